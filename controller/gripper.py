@@ -268,7 +268,7 @@ def grip(bus: ServoBus, config: ArmConfig, geometry: JawGeometry, action: Action
     bus.end_stream()
     state = bus.read_state()
     q = float(state.positions[i])
-    w = geometry.width(q)
+    w = max(geometry.width(q), 0.0)  # past the jaws' meeting angle the gap is nil (the model's pads only press in)
     holding = stopped and w > geometry.width(geometry.closed) + HOLDING_MARGIN
     load = None if state.loads is None else float(state.loads[i])
     return GripResult(action, q, w, holding, frac * stall / geometry.lever, frac, load, current_limited)

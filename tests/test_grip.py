@@ -115,15 +115,15 @@ def peg_scene(arm: str, folder: Path) -> Path:
 
 @pytest.mark.parametrize("arm", ARMS)
 def test_close_then_open_in_the_default_simulation(arm: str, tmp_path: Path) -> None:
-    """``armctl grip close`` then ``armctl grip open`` (the default simulation): exit 0, the close says what it holds."""
+    """``armctl grip close --json`` then ``armctl grip open --json`` (the default simulation): exit 0, closed on nothing, a gap of 0 mm or more."""
     cfg = tmp_path / "c.toml"
-    r = run_armctl("grip", "close", "--arm", arm, config=cfg)
+    r = run_armctl("grip", "close", "--arm", arm, "--json", config=cfg)
     assert r.returncode == 0, r.stderr
-    assert "closed on nothing" in r.stdout, r.stdout
+    closed, g = json.loads(r.stdout), geometry(arm)
+    assert not closed["holding"] and 0.0 <= closed["width"] < g.width(g.closed) + gripper.HOLDING_MARGIN, closed  # never negative
     r = run_armctl("grip", "open", "--arm", arm, "--json", config=cfg)
     assert r.returncode == 0, r.stderr
     out = json.loads(r.stdout)
-    g = geometry(arm)
     assert out["width"] == pytest.approx(g.widths[-1], abs=WIDTH_TOLERANCE)
 
 
