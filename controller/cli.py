@@ -927,6 +927,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_where)
 
     _add_follow_command(sub, common)
+    from armctl.controller.cli_jog import add_jog_command  # that module imports this one's helpers
+
+    add_jog_command(sub, common)
 
     for name in ("home", "rest"):
         p = sub.add_parser(name, help=f"move to the {name} pose")
