@@ -1,7 +1,8 @@
 """Kinematics, IK, trajectories, the control loop, configuration and the ``armctl`` command.
 
-``connect`` (``controller.session``) opens an arm for moving from Python; it is imported on first
-use, so ``import armctl.controller.<module>`` (and the ``armctl`` command) does not load it.
+``connect`` (``controller.session``) opens an arm for moving from Python, ``together``
+(``controller.multiarm``) makes several arms' moves start and end at once; they are imported on
+first use, so ``import armctl.controller.<module>`` (and the ``armctl`` command) does not load them.
 """
 
 from __future__ import annotations
@@ -10,8 +11,9 @@ from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from armctl.controller.session import connect
+    from armctl.controller.multiarm import together
 
-__all__ = ["connect"]
+__all__ = ["connect", "together"]
 
 
 def __getattr__(name: str) -> Any:
@@ -19,4 +21,8 @@ def __getattr__(name: str) -> Any:
         from armctl.controller.session import connect
 
         return connect
+    if name == "together":
+        from armctl.controller.multiarm import together
+
+        return together
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -829,7 +829,7 @@ def _add_workspace(sub: Any, common: Callable[..., None]) -> None:
 
 
 def _add_run(sub: Any, common: Callable[..., None]) -> None:
-    """``run FILE.toml`` (controller.program)."""
+    """``run FILE.toml`` (controller.program, controller.cli_run)."""
     p = sub.add_parser("run", help="run a program of steps (move, joints, go, grip, wait) from a TOML file, all checked first")
     p.add_argument("file", metavar="FILE.toml", help="the program (see examples/pick_place.toml)")
     common(p)
@@ -840,7 +840,7 @@ def _add_run(sub: Any, common: Callable[..., None]) -> None:
 
 
 def cmd_run(args: argparse.Namespace, out: _Out) -> int:
-    from armctl.controller.program import cmd_run as run
+    from armctl.controller.cli_run import cmd_run as run
 
     _check_positive("--tolerance", args.tolerance, "m")
     return run(args, out)
@@ -930,6 +930,9 @@ def build_parser() -> argparse.ArgumentParser:
     from armctl.controller.cli_jog import add_jog_command  # that module imports this one's helpers
 
     add_jog_command(sub, common)
+    from armctl.controller.cli_teleop import add_teleop_command  # the same
+
+    add_teleop_command(sub, common)
 
     for name in ("home", "rest"):
         p = sub.add_parser(name, help=f"move to the {name} pose")
@@ -1027,6 +1030,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return sim_bus(argv[1:])
     args = build_parser().parse_args(argv)
     if hasattr(args, "arm"):
+        args.arm_given = args.arm or args.global_arm  # on the command line (a program's [arms] refuses it)
         args.arm = args.arm or args.global_arm or os.environ.get("ARMCTL_ARM") or "so101"
     out = _Out(getattr(args, "json", False))
     func: Callable[[argparse.Namespace, _Out], int] = args.func

@@ -204,6 +204,13 @@ def grip_fraction(config: ArmConfig, geometry: JawGeometry, force: float | None)
     return force * geometry.lever / stall
 
 
+def press_angle(config: ArmConfig, geometry: JawGeometry, fraction: float) -> float:
+    """How far [rad] the gripper's goal is held beyond the jaw to grip with ``fraction`` of its servo's stall
+    torque (the servo's position loop: torque = stiffness x error)."""
+    servo = config.joint(geometry.joint).servo
+    return fraction * SERVO_MODELS[servo].stall_torque / SERVO_STIFFNESS[servo]
+
+
 def grip(bus: ServoBus, config: ArmConfig, geometry: JawGeometry, action: Action, *, width: float | None = None,
          force: float | None = None) -> GripResult:
     """Open, close, or go to ``width`` [m]; the bus is open, its torque is switched on (the arm held where it is).
@@ -221,9 +228,8 @@ def grip(bus: ServoBus, config: ArmConfig, geometry: JawGeometry, action: Action
     else:
         assert width is not None
         target = float(np.clip(geometry.angle(width), lo, hi))
-    servo = config.joint(geometry.joint).servo
-    stall = SERVO_MODELS[servo].stall_torque
-    press = frac * stall / SERVO_STIFFNESS[servo]  # [rad] the goal held beyond the jaw for the grip torque
+    stall = SERVO_MODELS[config.joint(geometry.joint).servo].stall_torque
+    press = press_angle(config, geometry, frac)  # [rad] the goal held beyond the jaw for the grip torque
 
     bus.torque(True)
     current_limited = bus.set_current_limit(i, frac)

@@ -116,6 +116,7 @@ class Session:
         self.rate_hz = rate_hz
         self.tolerance = tolerance
         self._open = True
+        self._together: Any = None  # a ``together`` block collecting this session's move (controller.multiarm)
 
     # ------------------------------------------------------------ context
     def __enter__(self) -> "Session":
@@ -290,10 +291,18 @@ class Session:
     def _run(self, plan: Any, goal_tip: np.ndarray | None, label: str) -> MoveResult:
         """Plan from the present pose (refusals raise here: nothing sent), torque on, plan again from
         where torque on holds the arm, stream, measure. Ctrl-C decelerates the arm to a halt (the
-        loop's stop), then raises KeyboardInterrupt."""
+        loop's stop), then raises KeyboardInterrupt. Inside a ``together`` block the move is only
+        collected (it runs, with the others, when the block ends; the call returns None)."""
+        if self._together is not None:
+            return self._together.add(self, plan, goal_tip, label)
         plan(self.bus.read_positions())
         self.bus.torque(True)
         report = self.arm.execute(self.bus, plan(self.bus.read_positions()), rate_hz=self.rate_hz)
+        return self._result(report, goal_tip, label)
+
+    def _result(self, report: Any, goal_tip: np.ndarray | None, label: str) -> MoveResult:
+        """The result of a streamed move, measured; KeyboardInterrupt after a Ctrl-C stop, NotReachedError
+        when it ended short."""
         q = self.bus.read_positions()
         tip = None if goal_tip is None else self.arm.tip_pose(q)[:3, 3]
         err = math.nan if tip is None else float(np.linalg.norm(tip - goal_tip))
