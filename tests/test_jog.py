@@ -91,7 +91,7 @@ def test_three_presses_of_w_under_tmux_move_the_tip_three_steps_in_x(tmp_path: P
             tmux.close()
         assert "EXITED 0" in screen and "3 steps" in screen, screen
         after, physics_after = where(bus.port, "so101", cfg), fk(bus.truth()["q"])
-        assert bus.truth()["torque"] == [True] * len(fk.config.joint_names)  # held where it stopped
+        assert all(bus.truth()["torque_enabled"])  # held where it stopped
     want = np.array([3 * STEP, 0.0, 0.0])
     np.testing.assert_allclose(after - before, want, atol=TIP_TOLERANCE)
     np.testing.assert_allclose(physics_after - physics_before, want, atol=TIP_TOLERANCE)
