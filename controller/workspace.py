@@ -166,6 +166,9 @@ def cmd_workspace(args: argparse.Namespace, out: Any) -> int:
     from armctl.controller.arm import Target
     from armctl.controller.cli import _load
 
+    if getattr(args, "scene", None):
+        raise ValueError("workspace does not take --scene: it checks the arm against its own model (itself and the "
+                         "floor), as move's plan does; a scene's objects are not in its checks")
     for name in ("z", "y", "step"):
         if not math.isfinite(getattr(args, name)):
             raise ValueError(f"--{name} must be a number of metres, got {getattr(args, name):g}")

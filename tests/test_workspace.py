@@ -71,6 +71,8 @@ def test_workspace_bad_step_is_one_line_and_exit_2(tmp_path: Path) -> None:
     none.touch()
     r = run_armctl("workspace", "--step", "0", config=none)
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--step" in r.stderr, r.stderr
+    r = run_armctl("workspace", "--scene", "cube", config=none)  # its checks would not see the cube: said, not ignored
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "--scene" in r.stderr, r.stderr
 
 
 def test_workspace_plot_is_a_picture(tmp_path: Path) -> None:
