@@ -29,7 +29,8 @@ from collections.abc import Sequence
 from typing import Any
 
 from armctl.sim.framing import FrameParser, Outcome, Packet, Reply
-from armctl.sim.servos import VirtualServo, WriteResult
+from armctl.sim.servo_vendor import WriteResult
+from armctl.sim.servos import VirtualServo
 from armctl.sim.tables import Reg
 
 HEADER = b"\xff\xff\xfd\x00"

@@ -12,7 +12,8 @@ import math
 import pytest
 
 from armctl.models import arm_dir
-from armctl.sim.servos import VirtualServo, WriteResult
+from armctl.sim.servo_vendor import WriteResult
+from armctl.sim.servos import VirtualServo
 from armctl.sim.tables import Reg, table
 from armctl.sim.world import World
 

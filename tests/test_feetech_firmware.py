@@ -15,7 +15,8 @@ import math
 import numpy as np
 
 from armctl.models import arm_dir
-from armctl.sim.servos import VirtualServo, WriteResult
+from armctl.sim.servo_vendor import WriteResult
+from armctl.sim.servos import VirtualServo
 from armctl.sim.tables import FEETECH_ERROR_BITS, Reg, table
 from armctl.sim.world import World
 
