@@ -65,7 +65,7 @@ from armctl.drivers.errors import ArmError  # noqa: E402
 from armctl.drivers.serialbus import SerialServoBus  # noqa: E402
 from armctl.drivers.serialport import latency_timer_ms  # noqa: E402
 from armctl.drivers.tables import Reg  # noqa: E402
-from armctl.sim.bus import MEAN_ANSWER_S  # noqa: E402
+from armctl.sim.wire import MEAN_ANSWER_S  # noqa: E402
 from simbus import BusHandle, start_bus  # noqa: E402
 
 Vendor = Literal["dynamixel", "feetech"]

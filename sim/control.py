@@ -14,13 +14,29 @@ import threading
 from collections import deque
 from dataclasses import fields
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any, Protocol
 
-from armctl.sim.faults import FaultSpec
-from armctl.sim.servos import GoalEvent
+from armctl.sim.faults import FaultEngine, FaultSpec
+from armctl.sim.hand import HandCommands
+from armctl.sim.servos import GoalEvent, VirtualServo
 
-if TYPE_CHECKING:
-    from armctl.sim.bus import BusServer
+class ServedBus(Protocol):
+    """What the control channel asks of the bus it serves (``sim.server.BusServer``)."""
+
+    path: str | None
+    protocol: str
+    servos: list[VirtualServo]
+    world: Any
+    goal_log: GoalLog
+    faults: FaultEngine
+
+    def servo(self, key: int | str) -> VirtualServo: ...
+    def truth(self) -> dict[str, Any]: ...
+    def stats(self) -> dict[str, Any]: ...
+    def registers(self, key: int | str) -> dict[str, Any]: ...
+    def power_cycle(self, keys: list[int | str] | None = None) -> list[int]: ...
+    def hand_commands(self) -> HandCommands: ...
+
 
 _GOAL_FIELDS = tuple(f.name for f in fields(GoalEvent))
 
@@ -98,7 +114,7 @@ class ControlServer:
     - ``{"op": "stop"}`` -> the bus shuts down cleanly
     """
 
-    def __init__(self, path: str | Path, bus: BusServer, on_stop: Any) -> None:
+    def __init__(self, path: str | Path, bus: ServedBus, on_stop: Any) -> None:
         self.path = Path(path)
         self.bus = bus
         self.on_stop = on_stop

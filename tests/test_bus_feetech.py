@@ -16,7 +16,8 @@ import pytest
 import scservo_sdk as scs
 
 from armctl.models import arm_dir
-from armctl.sim.bus import BusServer, load_arm
+from armctl.sim.bus import load_arm
+from armctl.sim.server import BusServer
 from armctl.sim.servos import VirtualServo
 from armctl.sim.tables import table
 from armctl.sim.world import World

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from armctl.sim.bus import (
+from armctl.sim.wire import (
     ANSWER_S,
     CONTROL_BUSY_S,
     MEAN_ANSWER_S,
