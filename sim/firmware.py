@@ -16,7 +16,7 @@ position-controller block diagram, and the same shape on Feetech STS):
    a step on Dynamixel, the firmware's top speed on Feetech.
 2. **PID** on the encoder reading (quantised to whole ticks, like the real
    encoder): duty = kp e + ki ∫e + kd ė, in the vendor's register scaling
-   (:func:`gains_from_registers`), limited to ± the torque-limit fraction.
+   (:func:`sim.motors.gains_from_registers`), limited to ± the torque-limit fraction.
 3. **Motor** (DC motor driven by PWM): τ = stall (duty − ω / ω₀), clipped to
    ± stall. At full duty this is exactly the datasheet torque-speed line
    τ_max(ω) = stall (1 − |ω|/ω₀) in the driving direction.
@@ -55,12 +55,12 @@ import math
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Literal
-
 import numpy as np
 from numpy.typing import ArrayLike
 
-Vendor = Literal["feetech", "dynamixel"]
+from armctl.sim.motors import MotorSpec, motor_spec
+from armctl.sim.profile import profile_step
+
 
 # Error words, in a fixed order; bit k of an error mask is ERRORS[k].
 ERRORS: tuple[str, ...] = ("input_voltage", "overheating", "encoder", "electrical_shock", "overload")
@@ -72,253 +72,6 @@ _BIT = {name: 1 << k for k, name in enumerate(ERRORS)}
 DEFAULT_SHUTDOWN: frozenset[str] = frozenset({"overheating", "electrical_shock", "overload", "encoder"})
 
 AMBIENT_TEMPERATURE = 25.0  # [°C]
-
-
-def _rpm(x: float) -> float:
-    return x * 2.0 * math.pi / 60.0
-
-
-def _kgcm(x: float) -> float:
-    return x * 9.80665 / 100.0
-
-
-@dataclass(frozen=True)
-class MotorSpec:
-    """Datasheet figures and firmware constants of one servo model.
-
-    stall_torque [N·m] and no_load_speed [rad/s] at rated_voltage [V];
-    stall_current / idle_current [A]; ticks_per_turn [ticks/turn] (may be
-    fractional for servos with a partial-turn range, e.g. 1024 over 300°);
-    factory_gains: raw (P, I, D) control-table values at delivery;
-    gain_divisors / sample_period: the vendor's register scaling (see
-    :func:`gains_from_registers`); overload_fraction: output torque, as a
-    fraction of stall, above which the overload timer runs; overload_time [s];
-    temperature_limit [°C]; voltage_range (min, max) [V]; max_velocity
-    [rad/s]: the firmware's speed cap when the profile velocity is 0 (inf:
-    no profile, a step); moving_threshold [rad/s]; thermal_rise [K]: steady
-    temperature rise at continuous stall torque; thermal_time_constant [s].
-    """
-
-    key: str
-    vendor: Vendor
-    stall_torque: float
-    no_load_speed: float
-    rated_voltage: float
-    stall_current: float
-    idle_current: float
-    ticks_per_turn: float
-    factory_gains: tuple[int, int, int]
-    gain_divisors: tuple[float, float, float]
-    sample_period: float
-    overload_fraction: float
-    overload_time: float
-    temperature_limit: float
-    voltage_range: tuple[float, float]
-    max_velocity: float
-    moving_threshold: float
-    thermal_rise: float
-    thermal_time_constant: float
-
-    @property
-    def rad_per_tick(self) -> float:
-        """Encoder resolution [rad/tick]."""
-        return 2.0 * math.pi / self.ticks_per_turn
-
-    @property
-    def back_emf_damping(self) -> float:
-        """Electrical damping of the motor at the output, stall/ω₀ [N·m·s/rad]."""
-        return self.stall_torque / self.no_load_speed
-
-    @property
-    def factory_gains_si(self) -> tuple[float, float, float]:
-        """Factory (kp [N·m/rad], ki [N·m/(rad·s)], kd [N·m·s/rad])."""
-        return gains_from_registers(self.key, *self.factory_gains)
-
-
-# --- Vendor register scaling -------------------------------------------------
-# Dynamixel X (e-Manual, "Position PID Gain"): KPP = P/128, KPI = I/65536,
-# KPD = D/16 act on the error in pulses and give PWM in counts, 885 counts =
-# 100 % (PWM Limit); "the constant in each equation includes the sampling
-# time" -- taken here as a 1 ms position loop (assumption).
-_DXL_DIVISORS = (128.0 * 885.0, 65536.0 * 885.0, 16.0 * 885.0)
-# Feetech STS: duty = P * error_ticks / 4000 (oscilloscope measurement on the
-# STS3215: 0.166 duty per rad per unit of P = 1/3927 per tick; a static
-# stiffness test of a 12 V STS3215 at factory gains, 20-30 ticks under
-# 1.04 N·m, agrees within 1.5x). I and D use the same per-tick scale over a
-# 1 ms loop (assumption: Feetech documents no scaling): I on the error summed
-# per millisecond / 1000, D on the error change per millisecond.
-_FT_DIVISORS = (4000.0, 4000.0 * 1000.0, 4000.0)
-_MS = 1e-3
-
-MOTORS: dict[str, MotorSpec] = {
-    # Feetech STS3215 12 V (C018): 30 kg·cm, 45 rpm (0.222 s/60°), 2.7 A stall,
-    # 180 mA no load; 4096 ticks. Factory P/I/D 32/0/32 (LeRobot writes 16/0/32).
-    # Overload: Feetech Overload Torque 80 %, Protection Time 2 s; 70 °C limit.
-    # Thermal: +23 K steady at ~50 % stall after 10 min (bench test) -> ~90 K at
-    # stall, ~150 s time constant. Speed cap at Goal Speed 0: 3400 steps/s.
-    "sts3215": MotorSpec(
-        key="sts3215", vendor="feetech", stall_torque=_kgcm(30.0), no_load_speed=_rpm(45.0),
-        rated_voltage=12.0, stall_current=2.7, idle_current=0.18, ticks_per_turn=4096,
-        factory_gains=(32, 0, 32), gain_divisors=_FT_DIVISORS, sample_period=_MS,
-        overload_fraction=0.8, overload_time=2.0, temperature_limit=70.0,
-        voltage_range=(4.0, 14.0), max_velocity=3400 * 2 * math.pi / 4096,
-        moving_threshold=0.1, thermal_rise=90.0, thermal_time_constant=150.0),
-    # Feetech STS3250: 50 kg·cm at 12 V, 0.133 s/60° (75 rpm), 4096 ticks,
-    # thermal protection 70 °C. Stall current not published here: scaled from
-    # the STS3215 by torque (estimate).
-    "sts3250": MotorSpec(
-        key="sts3250", vendor="feetech", stall_torque=_kgcm(50.0), no_load_speed=math.radians(60.0) / 0.133,
-        rated_voltage=12.0, stall_current=4.5, idle_current=0.2, ticks_per_turn=4096,
-        factory_gains=(32, 0, 32), gain_divisors=_FT_DIVISORS, sample_period=_MS,
-        overload_fraction=0.8, overload_time=2.0, temperature_limit=70.0,
-        voltage_range=(4.0, 14.0), max_velocity=3400 * 2 * math.pi / 4096,
-        moving_threshold=0.1, thermal_rise=90.0, thermal_time_constant=180.0),
-    # Feetech SCS0009 (SCS series, big-endian, potentiometer): 2.3 kg·cm and
-    # 0.1 s/60° at 6 V; 1024 steps over 300° (1228.8 ticks per turn).
-    # SCS default P 15, D 0, I 0; 80 °C limit. Currents are estimates.
-    "scs0009": MotorSpec(
-        key="scs0009", vendor="feetech", stall_torque=_kgcm(2.3), no_load_speed=math.radians(60.0) / 0.1,
-        rated_voltage=6.0, stall_current=0.9, idle_current=0.1, ticks_per_turn=1024 * 360.0 / 300.0,
-        factory_gains=(15, 0, 0), gain_divisors=_FT_DIVISORS, sample_period=_MS,
-        overload_fraction=0.8, overload_time=2.0, temperature_limit=80.0,
-        voltage_range=(4.0, 8.4), max_velocity=math.radians(60.0) / 0.1,
-        moving_threshold=0.1, thermal_rise=90.0, thermal_time_constant=60.0),
-    # ROBOTIS XL330-M288: 0.52 N·m at 5 V, 1.47 A; 103 rpm; factory P 400, I 0, D 0;
-    # Temperature Limit 70 °C. Overload time not published: 2 s (assumption).
-    "xl330-m288": MotorSpec(
-        key="xl330-m288", vendor="dynamixel", stall_torque=0.52, no_load_speed=_rpm(103.0),
-        rated_voltage=5.0, stall_current=1.47, idle_current=0.1, ticks_per_turn=4096,
-        factory_gains=(400, 0, 0), gain_divisors=_DXL_DIVISORS, sample_period=_MS,
-        overload_fraction=0.9, overload_time=2.0, temperature_limit=70.0,
-        voltage_range=(3.5, 7.0), max_velocity=math.inf,
-        moving_threshold=10 * _rpm(0.229), thermal_rise=90.0, thermal_time_constant=60.0),
-    # ROBOTIS XL430-W250: 1.4 N·m at 11.1 V, 1.3 A; 57 rpm; factory P 640, I 0,
-    # D 4000; Temperature Limit 72 °C; Min/Max Voltage Limit 6.0/14.0 V.
-    "xl430-w250": MotorSpec(
-        key="xl430-w250", vendor="dynamixel", stall_torque=1.4, no_load_speed=_rpm(57.0),
-        rated_voltage=11.1, stall_current=1.3, idle_current=0.15, ticks_per_turn=4096,
-        factory_gains=(640, 0, 4000), gain_divisors=_DXL_DIVISORS, sample_period=_MS,
-        overload_fraction=0.9, overload_time=2.0, temperature_limit=72.0,
-        voltage_range=(6.0, 14.0), max_velocity=math.inf,
-        moving_threshold=10 * _rpm(0.229), thermal_rise=90.0, thermal_time_constant=120.0),
-    # ROBOTIS XM430-W350: 4.1 N·m at 12 V, 2.3 A; 46 rpm; factory P 800, I 0, D 0;
-    # Temperature Limit 80 °C; Min/Max Voltage Limit 9.5/16.0 V.
-    "xm430-w350": MotorSpec(
-        key="xm430-w350", vendor="dynamixel", stall_torque=4.1, no_load_speed=_rpm(46.0),
-        rated_voltage=12.0, stall_current=2.3, idle_current=0.15, ticks_per_turn=4096,
-        factory_gains=(800, 0, 0), gain_divisors=_DXL_DIVISORS, sample_period=_MS,
-        overload_fraction=0.9, overload_time=2.0, temperature_limit=80.0,
-        voltage_range=(9.5, 16.0), max_velocity=math.inf,
-        moving_threshold=10 * _rpm(0.229), thermal_rise=90.0, thermal_time_constant=180.0),
-}
-
-
-def motor_spec(model_key: str) -> MotorSpec:
-    """The :class:`MotorSpec` of a model key; ``ValueError`` naming the known keys."""
-    try:
-        return MOTORS[model_key]
-    except KeyError:
-        raise ValueError(f"unknown servo model {model_key!r}; known models: {', '.join(sorted(MOTORS))}") from None
-
-
-def gains_from_registers(model_key: str, p_raw: int, i_raw: int, d_raw: int) -> tuple[float, float, float]:
-    """Raw control-table PID gains -> (kp [N·m/rad], ki [N·m/(rad·s)], kd [N·m·s/rad]).
-
-    Both vendors' loops compute a PWM duty from the position error in encoder
-    ticks: duty = P/dP · e + I/dI · Σe + D/dD · Δe, with Σ and Δ taken per
-    loop sample (``sample_period``) and (dP, dI, dD) the spec's
-    ``gain_divisors``; a duty of 1 gives stall torque at standstill. So
-
-        kp = P/dP · stall / rad_per_tick
-        ki = I/dI · stall / (rad_per_tick · T)
-        kd = D/dD · stall · T / rad_per_tick
-
-    Dynamixel X: dP = 128·885, dI = 65536·885, dD = 16·885 (e-Manual: KPP =
-    P/128 etc., 885 = full PWM). Feetech STS/SCS: dP = 4000 (measured), with I
-    and D on the same scale (assumed). Example: STS3215 factory P = 32 gives
-    kp = 15.3 N·m/rad; XM430-W350 factory P = 800 gives kp = 18.9 N·m/rad.
-    """
-    spec = motor_spec(model_key)
-    for name, raw in (("p_raw", p_raw), ("i_raw", i_raw), ("d_raw", d_raw)):
-        if raw < 0:
-            raise ValueError(f"{name} must be >= 0, got {raw}")
-    dp, di, dd = spec.gain_divisors
-    scale = spec.stall_torque / spec.rad_per_tick
-    t = spec.sample_period
-    return (p_raw / dp * scale, i_raw / di * scale / t, d_raw / dd * scale * t)
-
-
-# --- Pure building blocks ----------------------------------------------------
-
-
-def profile_duration(distance: float, velocity: float, acceleration: float) -> float:
-    """Time [s] the ideal profile takes for ``distance`` [rad] from rest to rest.
-
-    velocity [rad/s] and acceleration [rad/s²] may be ``inf`` (unlimited).
-    Trapezoid when the cruise speed is reached (d ≥ v²/a), triangle otherwise.
-    """
-    d = abs(distance)
-    if d == 0.0:
-        return 0.0
-    v, a = velocity, acceleration
-    if math.isinf(v) and math.isinf(a):
-        return 0.0
-    if math.isinf(a):
-        return d / v
-    if math.isinf(v) or d < v * v / a:
-        return 2.0 * math.sqrt(d / a)
-    return d / v + v / a
-
-
-def profile_step(p: np.ndarray, v: np.ndarray, goal: np.ndarray, v_max: np.ndarray,
-                 a_max: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Advance the desired trajectory (p [rad], v [rad/s]) by dt [s] toward goal.
-
-    Time-optimal under |v| ≤ v_max and |dv/dt| ≤ a_max (inf: unlimited), from
-    the present desired velocity (velocity override). Braking follows the
-    discrete-time curve v = -a dt/2 + sqrt((a dt/2)² + 2 a |e|), so it lands
-    on the goal without overshoot. Arrays of shape (n,); returns new arrays.
-    """
-    e = goal - p
-    s = np.abs(e)
-    sign = np.sign(e)
-    finite_a = np.isfinite(a_max)
-    a = np.where(finite_a, a_max, 0.0)
-    half = 0.5 * a * dt
-    with np.errstate(invalid="ignore"):
-        v_brake = np.where(finite_a, -half + np.sqrt(half * half + 2.0 * a * s), s / dt)
-    v_des = sign * np.minimum(v_max, v_brake)
-    # accelerate at most a dt per step; braking onto the curve may be sharper
-    dv = np.where(finite_a, np.clip(v_des - v, -a * dt, a * dt), v_des - v)
-    v_new = v + dv
-    braking = (np.abs(v_des) < np.abs(v)) & (v_des * v >= 0.0)
-    v_new = np.where(braking & (np.abs(v_new) > np.abs(v_des)), v_des, v_new)
-    p_new = p + v_new * dt
-    # last step: the goal is within this step's travel and we may stop here
-    arrive = (s <= np.abs(v_new) * dt + 1e-12) & (np.abs(v_new) <= np.where(finite_a, a * dt * 1.5, np.inf) + 1e-12)
-    arrive |= s < 1e-12
-    p_new = np.where(arrive, goal, p_new)
-    v_new = np.where(arrive, 0.0, v_new)
-    return p_new, v_new
-
-
-def motor_torque(duty: ArrayLike, omega: ArrayLike, stall_torque: ArrayLike, no_load_speed: ArrayLike) -> np.ndarray:
-    """DC motor at the output shaft: τ = stall (duty − ω/ω₀), clipped to ± stall [N·m].
-
-    duty in [-1, 1]; omega [rad/s]. At duty = 1 and 0 ≤ ω ≤ ω₀ this is the
-    datasheet torque-speed line; beyond the line the motor brakes.
-    """
-    stall = np.asarray(stall_torque, dtype=float)
-    tau = stall * (np.asarray(duty, dtype=float) - np.asarray(omega, dtype=float) / np.asarray(no_load_speed))
-    return np.clip(tau, -stall, stall)
-
-
-def torque_speed_limit(omega: ArrayLike, stall_torque: ArrayLike, no_load_speed: ArrayLike,
-                       torque_limit: ArrayLike = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """(lowest, highest) output torque [N·m] at ω [rad/s] with duty limited to ± torque_limit."""
-    lo = motor_torque(-np.asarray(torque_limit, dtype=float), omega, stall_torque, no_load_speed)
-    hi = motor_torque(np.asarray(torque_limit, dtype=float), omega, stall_torque, no_load_speed)
-    return lo, hi
 
 
 def error_words(mask: int) -> frozenset[str]:
@@ -362,7 +115,7 @@ class ServoBank:
     ``torque_enabled``, ``profile_velocity`` [rad/s] (inf = unlimited),
     ``profile_acceleration`` [rad/s²] (inf = unlimited), ``torque_limit``
     (fraction of full duty), ``kp``/``ki``/``kd`` (SI, see
-    :func:`gains_from_registers`), ``overload_fraction``, ``overload_time``
+    :func:`sim.motors.gains_from_registers`), ``overload_fraction``, ``overload_time``
     [s], ``protective_torque``, ``moving_threshold`` [rad/s]; state:
     ``p_ref``/``v_ref`` (the profile's desired trajectory),
     ``integral`` [rad·s], ``overload_timer`` [s], ``temperature`` [°C],

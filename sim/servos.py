@@ -35,6 +35,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
+from armctl.sim import motors
 from armctl.sim.servo_dynamixel import DynamixelRules
 from armctl.sim.servo_feetech import FeetechRules
 from armctl.sim.servo_present import PresentRegisters
@@ -84,13 +85,11 @@ class MotorFigures:
 
 
 def _default_firmware() -> tuple[Callable[..., tuple[float, float, float]], Callable[[str], MotorFigures]]:
-    from armctl.sim import firmware  # imported late: sim.firmware pulls in mujoco-side code
-
     def figures(key: str) -> MotorFigures:
-        spec = firmware.motor_spec(key)
+        spec = motors.motor_spec(key)
         return MotorFigures(stall_torque=float(spec.stall_torque), stall_current=float(spec.stall_current))
 
-    return firmware.gains_from_registers, figures
+    return motors.gains_from_registers, figures
 
 
 class VirtualServo:

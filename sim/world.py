@@ -34,7 +34,8 @@ import mujoco
 import numpy as np
 from numpy.typing import ArrayLike
 
-from armctl.sim.firmware import ERRORS, MotorSpec, ServoBank, error_words, motor_spec
+from armctl.sim.firmware import ERRORS, ServoBank, error_words
+from armctl.sim.motors import MotorSpec, motor_spec
 
 # The firmware runs at every physics step; real servo loops run at ~1 kHz, so a
 # model's own timestep is capped at this value unless given explicitly.
@@ -117,7 +118,7 @@ class World:
     """An arm in MuJoCo whose named joints are driven by servo firmware.
 
     mjcf: path of the MJCF; joints: joint names in bus order; motors: servo
-    model keys per joint (see :data:`sim.firmware.MOTORS`); timestep [s]:
+    model keys per joint (see :data:`sim.motors.MOTORS`); timestep [s]:
     physics (and firmware) step, default the model's own capped at 2 ms;
     keyframe: initial pose. At power-on every servo has torque off, its goal
     at the present angle, factory gains and an unlimited profile.
@@ -129,7 +130,7 @@ class World:
     rack and pinion, required for slide joints). Everything the World takes
     and gives is in joint units (rad or m, rad/s or m/s, N·m or N) except the
     PID gains, which are the servo's own (shaft N·m/rad, as
-    :func:`sim.firmware.gains_from_registers` gives them); the servo shaft
+    :func:`sim.motors.gains_from_registers` gives them); the servo shaft
     angle is ``transmission * q``.
     """
 
@@ -267,7 +268,7 @@ class World:
 
     @property
     def specs(self) -> tuple[MotorSpec, ...]:
-        """The :class:`sim.firmware.MotorSpec` of each joint's servo."""
+        """The :class:`sim.motors.MotorSpec` of each joint's servo."""
         return self._bank.specs
 
     @property
@@ -380,7 +381,7 @@ class World:
         ``snapshot().torque_enabled``); profile_velocity [rad/s] and
         profile_acceleration [rad/s²] (0 or inf = unlimited as the vendor
         defines it); torque_limit: duty limit in [0, 1]; gains: (kp, ki, kd)
-        in SI, e.g. from :func:`sim.firmware.gains_from_registers`.
+        in SI, e.g. from :func:`sim.motors.gains_from_registers`.
         Additions: overload_torque (fraction of stall above which the overload
         timer runs), overload_time [s], shutdown (error words that switch the
         torque off), protective_torque (duty limit while "overload" is latched

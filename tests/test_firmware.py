@@ -12,19 +12,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from armctl.sim.firmware import (
-    ERRORS,
-    MOTORS,
-    ServoBank,
-    error_mask,
-    error_words,
-    gains_from_registers,
-    motor_spec,
-    motor_torque,
-    profile_duration,
-    profile_step,
-    torque_speed_limit,
-)
+from armctl.sim.firmware import ERRORS, ServoBank, error_mask, error_words
+from armctl.sim.motors import MOTORS, gains_from_registers, motor_spec, motor_torque, torque_speed_limit
+from armctl.sim.profile import profile_duration, profile_step
 
 DT = 0.001  # [s]
 

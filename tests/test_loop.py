@@ -563,7 +563,7 @@ def test_sim_line_with_gravity_feed_forward_stays_on_the_line(so101):
     from armctl.controller import ik
     from armctl.controller.checks import sag_offset
     from armctl.controller.trajectory import plan_line
-    from armctl.sim.firmware import MOTORS
+    from armctl.sim.motors import MOTORS
 
     _, specs, limits, chain, model = so101
     n = len(chain.joint_names)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 from hypothesis import given, strategies as st
 
-from armctl.sim import firmware
+from armctl.sim import motors
 from armctl.sim.tables import (
     TABLES,
     Access,
@@ -179,7 +179,7 @@ def test_model_numbers_identify_the_table():
 
 
 def test_every_firmware_motor_has_a_table_of_its_vendor():
-    for key, spec in firmware.MOTORS.items():
+    for key, spec in motors.MOTORS.items():
         assert table(key).vendor.value == spec.vendor
         assert table(key).ticks_per_turn == pytest.approx(spec.ticks_per_turn)
 

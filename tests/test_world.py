@@ -20,7 +20,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from armctl.sim.firmware import MOTORS, gains_from_registers, profile_duration
+from armctl.sim.motors import MOTORS, gains_from_registers
+from armctl.sim.profile import profile_duration
 from armctl.sim.world import Snapshot, World
 
 REPO = Path(__file__).resolve().parents[1]
