@@ -41,7 +41,7 @@ class SimDriver(ServoBus):
     initial pose; world: an existing World to drive instead of building one
     (its joints must be the servos' joints, in order); max_velocity [rad/s] /
     max_acceleration [rad/s^2], shape (n,): the servos' motion profile; scene: an MJCF whose objects are
-    added to the world (``sim.world.load_model``).
+    added to the world (``sim.mjcf.load_model``).
     """
 
     def __init__(

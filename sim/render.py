@@ -12,13 +12,10 @@ import struct
 import time
 import zlib
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import mujoco
 import numpy as np
-
-if TYPE_CHECKING:
-    from armctl.sim.world import World
 
 
 class RenderError(RuntimeError):
@@ -65,22 +62,26 @@ def write_png(path: str | Path, rgb: np.ndarray) -> None:
     Path(path).write_bytes(png)
 
 
-def run_viewer(world: "World", speed: float = 1.0) -> None:
-    """Show ``world`` in mujoco.viewer until the window closes, stepping it at ``speed`` if idle."""
+class Lock(Protocol):
+    """A lock the viewer holds while it reads ``data`` (the stepping thread holds it while it writes)."""
+
+    def __enter__(self) -> object: ...
+    def __exit__(self, *exc: object) -> object: ...
+
+
+def require_display() -> None:
+    """Raise :class:`RenderError` unless there is a display for the interactive viewer."""
     if os.name != "nt" and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         raise RenderError("the interactive viewer needs a display (DISPLAY or WAYLAND_DISPLAY is not set)")
+
+
+def run_viewer(model: mujoco.MjModel, data: mujoco.MjData, lock: Lock) -> None:
+    """Show ``data`` of ``model`` in mujoco.viewer until the window closes (whoever steps it holds ``lock``)."""
+    require_display()
     import mujoco.viewer
 
-    started = False
-    if not world.running:
-        world.start(speed)
-        started = True
-    try:
-        with mujoco.viewer.launch_passive(world.model, world.data) as v:
-            while v.is_running():
-                with world._phys_lock:
-                    v.sync()
-                time.sleep(1.0 / 60.0)
-    finally:
-        if started:
-            world.stop()
+    with mujoco.viewer.launch_passive(model, data) as v:
+        while v.is_running():
+            with lock:
+                v.sync()
+            time.sleep(1.0 / 60.0)

@@ -27,91 +27,21 @@ import threading
 import time
 import tomllib
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
 
 import mujoco
 import numpy as np
 from numpy.typing import ArrayLike
 
-from armctl.sim.firmware import ERRORS, ServoBank, error_words
+from armctl.sim.render import OffscreenRenderer, require_display, run_viewer, write_png
+from armctl.sim.firmware import ERRORS, ServoBank
+from armctl.sim.mjcf import controlled_joints, free_bodies, load_model, neutralise_actuators
 from armctl.sim.motors import MotorSpec, motor_spec
+from armctl.sim.snapshot import Snapshot, WorldStats, bank_snapshot, frozen
 
 # The firmware runs at every physics step; real servo loops run at ~1 kHz, so a
 # model's own timestep is capped at this value unless given explicitly.
 MAX_DEFAULT_TIMESTEP = 0.002  # [s]
-
-
-def _frozen(a: np.ndarray) -> np.ndarray:
-    a = np.array(a, copy=True)
-    a.flags.writeable = False
-    return a
-
-
-@dataclass(frozen=True)
-class Snapshot:
-    """A consistent copy of the arm and its servos at sim time ``t`` [s].
-
-    Arrays are read-only, shape (n,), in the world's joint order:
-    q [rad], qd [rad/s], effort (motor torque) [N·m], goal [rad],
-    torque_enabled, moving (bool), voltage [V], temperature [°C];
-    errors: one frozenset of error words per servo.
-    Additions beyond the contract: duty (PWM fraction in [-1, 1]),
-    current (motor current) [A], trajectory_q / trajectory_qd (the profile's
-    desired position [rad] and velocity [rad/s], Dynamixel's Position/Velocity
-    Trajectory), external (applied external torque) [N·m], step (physics
-    step count).
-    """
-
-    t: float
-    q: np.ndarray
-    qd: np.ndarray
-    effort: np.ndarray
-    goal: np.ndarray
-    torque_enabled: np.ndarray
-    moving: np.ndarray
-    errors: tuple[frozenset[str], ...]
-    voltage: np.ndarray
-    temperature: np.ndarray
-    duty: np.ndarray
-    current: np.ndarray
-    trajectory_q: np.ndarray
-    trajectory_qd: np.ndarray
-    external: np.ndarray
-    step: int
-    watchdog_tripped: np.ndarray | None = None  # Dynamixel Bus Watchdog error per servo (bool)
-
-
-@dataclass(frozen=True)
-class WorldStats:
-    """Counters of the stepping: steps taken; overruns = times the background
-    thread fell behind real time (by more than ``max_lag``) and dropped the
-    lag; lag [s] behind the requested sim time at the last check; running;
-    speed (the requested sim/wall ratio)."""
-
-    steps: int
-    overruns: int
-    lag: float
-    running: bool
-    speed: float
-
-
-def load_model(mjcf: str | Path, scene: str | Path | None = None) -> mujoco.MjModel:
-    """The arm's MJCF, with a scene's worldbody (a table, objects) added to its world when given.
-
-    The scene's names get the prefix ``scene/`` (``scene/cube``); the arm's keyframes keep their
-    joint values and give the scene's joints their MJCF pose (MuJoCo fills a keyframe's missing
-    qpos from qpos0).
-    """
-    if scene is None:
-        return mujoco.MjModel.from_xml_path(str(mjcf))
-    spec = mujoco.MjSpec.from_file(str(mjcf))
-    objects = mujoco.MjSpec.from_file(str(scene))
-    spec.attach(objects, prefix=SCENE_PREFIX, frame=spec.worldbody.add_frame())
-    return spec.compile()
-
-
-SCENE_PREFIX = "scene/"
 
 
 class World:
@@ -165,51 +95,16 @@ class World:
         self.motor_keys: tuple[str, ...] = tuple(motors)
         m = self.model
 
-        jids, qadr, dadr, ranges = [], [], [], []
-        for name in self.joint_names:
-            jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)
-            if jid < 0:
-                known = [m.joint(k).name for k in range(m.njnt)]
-                raise ValueError(f"joint {name!r} not in {path.name}; joints there: {', '.join(known)}")
-            if int(m.jnt_type[jid]) not in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)):
-                raise ValueError(f"joint {name!r} is not a hinge or slide joint; a servo drives one degree of freedom")
-            jids.append(jid)
-            qadr.append(m.jnt_qposadr[jid])
-            dadr.append(m.jnt_dofadr[jid])
-            lo, hi = m.jnt_range[jid] if m.jnt_limited[jid] else (-math.inf, math.inf)
-            ranges.append((float(lo), float(hi)))
-        if transmission is None:
-            gear = [1.0] * len(jids)
-            for name, jid in zip(self.joint_names, jids):
-                if int(m.jnt_type[jid]) == int(mujoco.mjtJoint.mjJNT_SLIDE):
-                    raise ValueError(f"joint {name!r} is a slide joint: give transmission= (servo rad per metre, "
-                                     "2*pi / metres_per_turn), or load the arm with World.from_arm")
-        else:
-            gear = [float(g) for g in transmission]
-            if len(gear) != len(jids) or not all(math.isfinite(g) and g != 0.0 for g in gear):
-                raise ValueError(f"transmission needs {len(jids)} finite non-zero ratios, got {list(transmission)}")
-        if len(set(jids)) != len(jids):
-            raise ValueError(f"joints listed twice: {list(self.joint_names)}")
+        jids, qadr, dadr, ranges, gear = controlled_joints(m, self.joint_names, transmission, path.name)
         self._jids = np.array(jids)
         self._qadr = np.array(qadr)
         self._dadr = np.array(dadr)
-        self.joint_range: np.ndarray = _frozen(np.array(ranges))  # (n, 2) [rad]; ±inf if unlimited
-
+        self.joint_range: np.ndarray = frozen(np.array(ranges))  # (n, 2) [rad]; ±inf if unlimited
         # neutralise actuators on the controlled joints (see module docstring)
-        self.taken_actuators: tuple[str, ...] = ()
-        taken = []
-        for a in range(m.nu):
-            if int(m.actuator_trntype[a]) in (int(mujoco.mjtTrn.mjTRN_JOINT), int(mujoco.mjtTrn.mjTRN_JOINTINPARENT)) \
-                    and int(m.actuator_trnid[a, 0]) in jids:
-                m.actuator_gainprm[a, :] = 0.0
-                m.actuator_biasprm[a, :] = 0.0
-                m.actuator_gaintype[a] = int(mujoco.mjtGain.mjGAIN_FIXED)
-                m.actuator_biastype[a] = int(mujoco.mjtBias.mjBIAS_NONE)
-                taken.append(m.actuator(a).name or f"actuator{a}")
-        self.taken_actuators = tuple(taken)
+        self.taken_actuators: tuple[str, ...] = neutralise_actuators(m, jids)
 
         self._g = np.array(gear)
-        self.transmission: np.ndarray = _frozen(self._g)  # servo rad per joint unit
+        self.transmission: np.ndarray = frozen(self._g)  # servo rad per joint unit
         # the MJCF's joint damping seen from the servo shaft
         self._bank = ServoBank(self.motor_keys, model_damping=m.dof_damping[self._dadr] / self._g**2)
         self.n = len(self.joint_names)
@@ -229,7 +124,7 @@ class World:
         self._speed = 0.0
         self.max_lag = 0.1  # [s] of sim time the background thread may fall behind before dropping it
         self._mask_words: dict[int, frozenset[str]] = {}
-        self._renderer = None
+        self._renderer: OffscreenRenderer | None = None
         self.reset(keyframe=keyframe)
 
     # ---------------------------------------------------------------- loading
@@ -329,34 +224,15 @@ class World:
 
     def _publish_cached(self) -> None:
         self._stale = False
-        b = self._bank
-        words = []
-        for m in b.errors.tolist():
-            w = self._mask_words.get(m)
-            if w is None:
-                w = self._mask_words[m] = error_words(m)
-            words.append(w)
-        g = self._g
-        snap = Snapshot(
-            t=self._t, q=_frozen(self._q), qd=_frozen(self._qd), effort=_frozen(b.effort * g),
-            goal=_frozen(b.goal / g), torque_enabled=_frozen(b.torque_enabled), moving=_frozen(b.moving),
-            errors=tuple(words), voltage=_frozen(b.voltage), temperature=_frozen(b.temperature),
-            duty=_frozen(b.duty), current=_frozen(b.current), trajectory_q=_frozen(b.p_ref / g),
-            trajectory_qd=_frozen(b.v_ref / g), external=_frozen(self._external + self._hand_torque), step=self._steps,
-            watchdog_tripped=_frozen(b.watchdog_tripped))
+        snap = bank_snapshot(self._bank, self._g, self._mask_words, t=self._t, q=self._q, qd=self._qd,
+                             external=self._external + self._hand_torque, step=self._steps)
         with self._snap_lock:
             self._snap = snap
 
     def free_bodies(self) -> dict[str, dict[str, list[float]]]:
         """Each body on a free joint (a scene's objects) by name: ``pos`` [m], ``quat`` (w, x, y, z), world frame."""
-        m, d = self.model, self.data
-        out = {}
         with self._phys_lock:
-            for j in range(m.njnt):
-                if int(m.jnt_type[j]) == int(mujoco.mjtJoint.mjJNT_FREE):
-                    b = int(m.jnt_bodyid[j])
-                    out[m.body(b).name] = {"pos": d.xpos[b].tolist(), "quat": d.xquat[b].tolist()}
-        return out
+            return free_bodies(self.model, self.data)
 
     # --------------------------------------------------------------- commands
     def _index(self, i: int) -> int:
@@ -598,15 +474,14 @@ class World:
         """Offscreen image of the present state, shape (height, width, 3) uint8; written
         as PNG to ``path`` if given. Needs OpenGL (``MUJOCO_GL=egl`` or
         ``osmesa`` headless); raises :class:`sim.render.RenderError` otherwise."""
-        from armctl.sim import render as _render
         if self._renderer is None or self._renderer.size != (width, height):
             if self._renderer is not None:
                 self._renderer.close()
-            self._renderer = _render.OffscreenRenderer(self.model, width, height)
+            self._renderer = OffscreenRenderer(self.model, width, height)
         with self._phys_lock:
             img = self._renderer.render(self.data, camera)
         if path is not None:
-            _render.write_png(path, img)
+            write_png(path, img)
         return img
 
     def viewer(self, speed: float = 1.0) -> None:
@@ -614,5 +489,12 @@ class World:
 
         Steps the world in the background at ``speed`` if it is not running already.
         """
-        from armctl.sim import render as _render
-        _render.run_viewer(self, speed)
+        require_display()
+        started = not self.running
+        if started:
+            self.start(speed)
+        try:
+            run_viewer(self.model, self.data, self._phys_lock)
+        finally:
+            if started:
+                self.stop()

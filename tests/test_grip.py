@@ -286,7 +286,7 @@ def test_a_bad_gripper_table_names_file_and_key(change: str, says: str, tmp_path
 # ------------------------------------------------------------------ the cube scene
 def scene_model(arm: str) -> mujoco.MjModel:
     from armctl.models import scene_path
-    from armctl.sim.world import load_model
+    from armctl.sim.mjcf import load_model
 
     return load_model(load_arm(arm).mjcf, scene_path("cube"))
 

@@ -22,7 +22,8 @@ import pytest
 
 from armctl.sim.motors import MOTORS, gains_from_registers
 from armctl.sim.profile import profile_duration
-from armctl.sim.world import Snapshot, World
+from armctl.sim.snapshot import Snapshot
+from armctl.sim.world import World
 
 REPO = Path(__file__).resolve().parents[1]
 MODELS = Path(__file__).resolve().parent / "models"
