@@ -143,7 +143,7 @@ class ServoBank:
         self.v_max = np.array([s.voltage_range[1] for s in sp])
         self.thermal_rise = np.array([s.thermal_rise for s in sp])
         self.thermal_tau = np.array([s.thermal_time_constant for s in sp])
-        b_emf = self.stall / self.no_load
+        b_emf = np.array([s.back_emf_damping for s in sp])
         md = np.zeros(n) if model_damping is None else np.asarray(model_damping, dtype=float).reshape(n)
         self.model_damping = np.clip(md, 0.0, b_emf)
         self.quantize = quantize

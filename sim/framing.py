@@ -11,8 +11,11 @@ way, so a truncated request can never hold the parser.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
+from typing import Any
+
+from armctl.sim.servos import VirtualServo
 
 
 @dataclass(frozen=True)
@@ -131,3 +134,16 @@ class FrameParser:
             self._partial_since = now
             return False
         return now - self._partial_since > self.grace + total * self.byte_time
+
+
+def sync_write(by_id: Mapping[int, VirtualServo], p: bytes, start: int, addr: int, length: int, snap: Any) -> None:
+    """Carry out a Sync Write whose (id, ``length`` data bytes) entries begin at ``p[start]``: each servo
+    listed writes its bytes at ``addr``. A parameter block that does not divide into whole entries is
+    ignored (both vendors' servos take none of it)."""
+    step = 1 + length
+    if length == 0 or (len(p) - start) % step:
+        return
+    for k in range(start, len(p), step):
+        s = by_id.get(p[k])
+        if s is not None:
+            s.write(addr, p[k + 1 : k + step], snap, via="sync_write")

@@ -1,9 +1,7 @@
 """The servo models' motors and firmware constants, as data: datasheet figures with their sources.
 
 This is the simulation's own copy of the servo facts (the drivers keep
-theirs): the independent oracle the drivers are tested against. The motor
-law: a DC motor driven by PWM, τ = stall (duty − ω / ω₀), clipped to ±
-stall; at full duty the datasheet torque-speed line.
+theirs): the independent oracle the drivers are tested against.
 """
 
 from __future__ import annotations
@@ -11,9 +9,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from typing import Any, Literal
-
-import numpy as np
-from numpy.typing import ArrayLike
 
 Vendor = Literal["feetech", "dynamixel"]
 
@@ -187,22 +182,3 @@ def gains_from_registers(model_key: str, p_raw: int, i_raw: int, d_raw: int) -> 
     scale = spec.stall_torque / spec.rad_per_tick
     t = spec.sample_period
     return (p_raw / dp * scale, i_raw / di * scale / t, d_raw / dd * scale * t)
-
-
-def motor_torque(duty: ArrayLike, omega: ArrayLike, stall_torque: ArrayLike, no_load_speed: ArrayLike) -> np.ndarray:
-    """DC motor at the output shaft: τ = stall (duty − ω/ω₀), clipped to ± stall [N·m].
-
-    duty in [-1, 1]; omega [rad/s]. At duty = 1 and 0 ≤ ω ≤ ω₀ this is the
-    datasheet torque-speed line; beyond the line the motor brakes.
-    """
-    stall = np.asarray(stall_torque, dtype=float)
-    tau = stall * (np.asarray(duty, dtype=float) - np.asarray(omega, dtype=float) / np.asarray(no_load_speed))
-    return np.clip(tau, -stall, stall)
-
-
-def torque_speed_limit(omega: ArrayLike, stall_torque: ArrayLike, no_load_speed: ArrayLike,
-                       torque_limit: ArrayLike = 1.0) -> tuple[np.ndarray, np.ndarray]:
-    """(lowest, highest) output torque [N·m] at ω [rad/s] with duty limited to ± torque_limit."""
-    lo = motor_torque(-np.asarray(torque_limit, dtype=float), omega, stall_torque, no_load_speed)
-    hi = motor_torque(np.asarray(torque_limit, dtype=float), omega, stall_torque, no_load_speed)
-    return lo, hi

@@ -7,28 +7,7 @@ override"), as in the ROBOTIS e-Manual's profile description and on Feetech STS.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
-
-
-def profile_duration(distance: float, velocity: float, acceleration: float) -> float:
-    """Time [s] the ideal profile takes for ``distance`` [rad] from rest to rest.
-
-    velocity [rad/s] and acceleration [rad/s²] may be ``inf`` (unlimited).
-    Trapezoid when the cruise speed is reached (d ≥ v²/a), triangle otherwise.
-    """
-    d = abs(distance)
-    if d == 0.0:
-        return 0.0
-    v, a = velocity, acceleration
-    if math.isinf(v) and math.isinf(a):
-        return 0.0
-    if math.isinf(a):
-        return d / v
-    if math.isinf(v) or d < v * v / a:
-        return 2.0 * math.sqrt(d / a)
-    return d / v + v / a
 
 
 def profile_step(p: np.ndarray, v: np.ndarray, goal: np.ndarray, v_max: np.ndarray,

@@ -28,14 +28,13 @@ import enum
 from collections.abc import Sequence
 from typing import Any
 
-from armctl.sim.framing import FrameParser, Outcome, Packet, Reply
+from armctl.sim.framing import FrameParser, Outcome, Packet, Reply, sync_write
 from armctl.sim.servo_vendor import WriteResult
 from armctl.sim.servos import VirtualServo
 from armctl.sim.tables import Reg
 
 HEADER = b"\xff\xff\xfd\x00"
 BROADCAST_ID = 0xFE
-MAX_ID = 0xFC
 MAX_LENGTH = 1024  # largest LEN field taken [bytes]; the SDK's packet buffers are 1 KiB
 
 
@@ -313,14 +312,7 @@ class DxlHandler:
         elif inst == Inst.SYNC_WRITE:
             if not bcast or len(p) < 4:
                 return out
-            addr, length = _u16(p, 0), _u16(p, 2)
-            step = 1 + length
-            if length == 0 or (len(p) - 4) % step:
-                return out
-            for k in range(4, len(p), step):
-                s = by_id.get(p[k])
-                if s is not None:
-                    s.write(addr, p[k + 1 : k + step], snap, via="sync_write")
+            sync_write(by_id, p, 4, _u16(p, 0), _u16(p, 2), snap)
         elif inst == Inst.BULK_WRITE:
             if not bcast:
                 return out

@@ -18,7 +18,7 @@ import enum
 from collections.abc import Sequence
 from typing import Any
 
-from armctl.sim.framing import FrameParser, Outcome, Packet, Reply
+from armctl.sim.framing import FrameParser, Outcome, Packet, Reply, sync_write
 from armctl.sim.servos import VirtualServo
 
 HEADER = b"\xff\xff"
@@ -150,12 +150,5 @@ class FeetechHandler:
         elif inst == Inst.SYNC_WRITE:
             if not bcast or len(p) < 2:
                 return out
-            addr, length = p[0], p[1]
-            step = 1 + length
-            if length == 0 or (len(p) - 2) % step:
-                return out
-            for k in range(2, len(p), step):
-                s = by_id.get(p[k])
-                if s is not None:
-                    s.write(addr, p[k + 1 : k + step], snap, via="sync_write")
+            sync_write(by_id, p, 2, p[0], p[1], snap)
         return out

@@ -29,7 +29,7 @@ import math
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType
-from typing import Literal
+from typing import Any, Literal
 
 Endian = Literal["little", "big"]
 
@@ -595,8 +595,40 @@ _DXL_POSITION_MODES = frozenset({3, 4, 5})
 # What differs between the XL330 and the X430 pages beyond the figures (e-Manual control tables):
 # Shutdown default 53 (input voltage too) vs 52, Baud Rate 0..6 vs 0..7, Drive Mode 0..5 vs 0..13,
 # Protocol Type 2..22 vs 1..2, PWM Slope (62) on the XL330 only, 20 vs 56 indirect pairs (table end 227 vs 661).
-_XL330 = dict(shutdown=53, baud_max=6, drive_mode_max=5, protocol_range=(2, 22), pwm_slope=140, indirect=20)
-_X430 = dict(shutdown=52, baud_max=7, drive_mode_max=13, protocol_range=(1, 2), pwm_slope=None, indirect=56)
+_XL330 = dict(shutdown=53, baud_max=6, drive_mode_max=5, protocol_range=(2, 22), pwm_slope=140, indirect=20, size=228)
+_X430 = dict(shutdown=52, baud_max=7, drive_mode_max=13, protocol_range=(1, 2), pwm_slope=None, indirect=56, size=662)
+# The XL330-M288 and -M077 pages differ only in model number and Velocity Limit.
+_XL330_FIGURES = dict(max_voltage=70, min_voltage=35, voltage_range=(31, 70), temperature_limit=70,
+                      velocity_limit_max=2047, pid=(400, 0, 0), velocity_pi=(180, 1600), current_limit=1750)
+
+
+def _dxl_x(key: str, model_number: int, series: dict[str, Any], *, current: float,
+           operating_modes: frozenset[int] = frozenset({0, 1, 3, 4, 5, 16}),
+           position_modes: frozenset[int] = _DXL_POSITION_MODES, **figures: Any) -> ControlTable:
+    """An X-series servo (Protocol 2.0, little-endian, 4096 steps/turn, firmware 46): they differ in
+    model number, the series (``_XL330`` or ``_X430``: table size and what else the pages share), the
+    Present Current unit [A] (0: none), the operating modes and the figures of the model's page."""
+    return ControlTable(
+        model_key=key,
+        model_number=model_number,
+        vendor=Vendor.DYNAMIXEL,
+        endian="little",
+        size=series["size"],
+        registers=_table(
+            _x_series(model_number=model_number, firmware=46, **figures,
+                      **{k: v for k, v in series.items() if k != "size"})
+        ),
+        ticks_per_turn=4096,
+        position_max=4095,
+        wraps=True,
+        units=Units(**_DXL_UNITS, current=current),
+        baud_rates=DXL_X_BAUD_RATES,
+        error_bits=DXL_ERROR_BITS,
+        operating_modes=operating_modes,
+        position_modes=position_modes,
+        default_firmware=46,
+    )
+
 
 def _sts(key: str, model_number: int, *, max_voltage: int) -> ControlTable:
     """An STS-series servo (little-endian, 4096 steps/turn, homing offset): they differ in model
@@ -624,98 +656,15 @@ def _sts(key: str, model_number: int, *, max_voltage: int) -> ControlTable:
 
 TABLES: Mapping[str, ControlTable] = MappingProxyType(
     {
-        "xl330-m288": ControlTable(
-            model_key="xl330-m288",
-            model_number=1200,
-            vendor=Vendor.DYNAMIXEL,
-            endian="little",
-            size=228,
-            registers=_table(
-                _x_series(
-                    model_number=1200, firmware=46, max_voltage=70, min_voltage=35, voltage_range=(31, 70),
-                    temperature_limit=70, velocity_limit=445, velocity_limit_max=2047, pid=(400, 0, 0),
-                    velocity_pi=(180, 1600), current_limit=1750, **_XL330,
-                )
-            ),
-            ticks_per_turn=4096,
-            position_max=4095,
-            wraps=True,
-            units=Units(**_DXL_UNITS, current=0.001),
-            baud_rates=DXL_X_BAUD_RATES,
-            error_bits=DXL_ERROR_BITS,
-            operating_modes=frozenset({0, 1, 3, 4, 5, 16}),
-            position_modes=_DXL_POSITION_MODES,
-            default_firmware=46,
-        ),
-        "xl330-m077": ControlTable(
-            model_key="xl330-m077",
-            model_number=1190,
-            vendor=Vendor.DYNAMIXEL,
-            endian="little",
-            size=228,
-            registers=_table(
-                _x_series(
-                    model_number=1190, firmware=46, max_voltage=70, min_voltage=35, voltage_range=(31, 70),
-                    temperature_limit=70, velocity_limit=1023, velocity_limit_max=2047, pid=(400, 0, 0),
-                    velocity_pi=(180, 1600), current_limit=1750, **_XL330,
-                )
-            ),
-            ticks_per_turn=4096,
-            position_max=4095,
-            wraps=True,
-            units=Units(**_DXL_UNITS, current=0.001),
-            baud_rates=DXL_X_BAUD_RATES,
-            error_bits=DXL_ERROR_BITS,
-            operating_modes=frozenset({0, 1, 3, 4, 5, 16}),
-            position_modes=_DXL_POSITION_MODES,
-            default_firmware=46,
-        ),
-        "xl430-w250": ControlTable(
-            model_key="xl430-w250",
-            model_number=1060,
-            vendor=Vendor.DYNAMIXEL,
-            endian="little",
-            size=662,
-            registers=_table(
-                _x_series(
-                    model_number=1060, firmware=46, max_voltage=140, min_voltage=60, voltage_range=(60, 140),
-                    temperature_limit=72, velocity_limit=265, velocity_limit_max=1023, pid=(640, 0, 4000),
-                    velocity_pi=(100, 1000), current_limit=None, **_X430,
-                )
-            ),
-            ticks_per_turn=4096,
-            position_max=4095,
-            wraps=True,
-            units=Units(**_DXL_UNITS),
-            baud_rates=DXL_X_BAUD_RATES,
-            error_bits=DXL_ERROR_BITS,
-            operating_modes=frozenset({1, 3, 4, 16}),
-            position_modes=frozenset({3, 4}),
-            default_firmware=46,
-        ),
-        "xm430-w350": ControlTable(
-            model_key="xm430-w350",
-            model_number=1020,
-            vendor=Vendor.DYNAMIXEL,
-            endian="little",
-            size=662,
-            registers=_table(
-                _x_series(
-                    model_number=1020, firmware=46, max_voltage=160, min_voltage=95, voltage_range=(95, 160),
-                    temperature_limit=80, velocity_limit=200, velocity_limit_max=1023, pid=(800, 0, 0),
-                    velocity_pi=(100, 1920), current_limit=1193, **_X430,
-                )
-            ),
-            ticks_per_turn=4096,
-            position_max=4095,
-            wraps=True,
-            units=Units(**_DXL_UNITS, current=0.00269),
-            baud_rates=DXL_X_BAUD_RATES,
-            error_bits=DXL_ERROR_BITS,
-            operating_modes=frozenset({0, 1, 3, 4, 5, 16}),
-            position_modes=_DXL_POSITION_MODES,
-            default_firmware=46,
-        ),
+        "xl330-m288": _dxl_x("xl330-m288", 1200, _XL330, current=0.001, velocity_limit=445, **_XL330_FIGURES),
+        "xl330-m077": _dxl_x("xl330-m077", 1190, _XL330, current=0.001, velocity_limit=1023, **_XL330_FIGURES),
+        "xl430-w250": _dxl_x("xl430-w250", 1060, _X430, current=0.0, operating_modes=frozenset({1, 3, 4, 16}),
+                             position_modes=frozenset({3, 4}), max_voltage=140, min_voltage=60,
+                             voltage_range=(60, 140), temperature_limit=72, velocity_limit=265,
+                             velocity_limit_max=1023, pid=(640, 0, 4000), velocity_pi=(100, 1000), current_limit=None),
+        "xm430-w350": _dxl_x("xm430-w350", 1020, _X430, current=0.00269, max_voltage=160, min_voltage=95,
+                             voltage_range=(95, 160), temperature_limit=80, velocity_limit=200,
+                             velocity_limit_max=1023, pid=(800, 0, 0), velocity_pi=(100, 1920), current_limit=1193),
         # The SO-101 runs the 12 V STS3215 (C018): operating range 4-14 V (datasheet; measured on a
         # bench, TheRobotStudio/SO-ARM100 issue 134), so Max Input Voltage 14.0 V, as on the 12 V
         # STS3250; the 7.4 V part (C001) ships with 8.0 V (Feetech STS memory table default 80).

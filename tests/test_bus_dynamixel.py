@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 import serial
 
-from armctl.sim import profile
 from armctl.sim.bus import load_arm
+from motion_oracle import profile_duration
 from simbus import start_bus
 
 ARM = load_arm("koch")
@@ -196,7 +196,7 @@ def test_sync_write_goals_reach_them_in_the_time_the_servo_speed_implies_and_hol
     t_goal = koch.goals()[-1]["t"]  # sim time the last goal hit the servo [s]
     # the profile's own duration at 1.44 rad/s, and a generous allowance for settling against gravity
     v = v_raw * 0.229 * 2 * math.pi / 60
-    budget = profile.profile_duration(np.abs(delta).max() * 2 * math.pi / 4096, v, math.inf) + 0.5
+    budget = profile_duration(np.abs(delta).max() * 2 * math.pi / 4096, v, math.inf) + 0.5
     while True:
         now = sync_read_positions(port, ph)
         t = koch.truth()["t"]

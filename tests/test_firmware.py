@@ -13,8 +13,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from armctl.sim.firmware import ERRORS, ServoBank, error_mask, error_words
-from armctl.sim.motors import MOTORS, gains_from_registers, motor_spec, motor_torque, torque_speed_limit
-from armctl.sim.profile import profile_duration, profile_step
+from armctl.sim.motors import MOTORS, gains_from_registers, motor_spec
+from armctl.sim.profile import profile_step
+from motion_oracle import motor_torque, profile_duration, torque_speed_limit
 
 DT = 0.001  # [s]
 

@@ -21,9 +21,9 @@ import numpy as np
 import pytest
 
 from armctl.sim.motors import MOTORS, gains_from_registers
-from armctl.sim.profile import profile_duration
 from armctl.sim.snapshot import Snapshot
 from armctl.sim.world import World
+from motion_oracle import profile_duration
 
 REPO = Path(__file__).resolve().parents[1]
 MODELS = Path(__file__).resolve().parent / "models"
