@@ -51,9 +51,8 @@ from pathlib import Path
 from typing import Any, Literal
 
 REPO = Path(__file__).resolve().parents[1]
-for _p in (REPO, REPO / "tests"):  # this checkout's packages; tests/simbus.py starts the bus process
-    if str(_p) not in sys.path:
-        sys.path.insert(0, str(_p))
+if str(REPO) not in sys.path:  # run as a script: this checkout's benchmarks package
+    sys.path.insert(0, str(REPO))
 
 import numpy as np  # noqa: E402
 import serial  # noqa: E402
@@ -66,7 +65,7 @@ from armctl.drivers.serialbus import SerialServoBus  # noqa: E402
 from armctl.drivers.serialport import latency_timer_ms  # noqa: E402
 from armctl.drivers.tables import Reg  # noqa: E402
 from armctl.sim.wire import MEAN_ANSWER_S  # noqa: E402
-from simbus import BusHandle, start_bus  # noqa: E402
+from armctl.sim.launch import BusHandle, start_bus  # noqa: E402
 
 Vendor = Literal["dynamixel", "feetech"]
 ARMS: dict[str, str] = {"dynamixel": "koch", "feetech": "so101"}  # vendor -> the arm benchmarked

@@ -1,7 +1,7 @@
 """Follow benchmark: ``armctl follow`` over ``armctl sim-bus``, judged on the wire and the physics.
 
 For each arm (so101: Feetech STS3215; koch: Dynamixel), one ``armctl sim-bus`` and one ``armctl
-follow --port PTY --arm ARM --json`` (the console script, run as tests/clihelp.py ``popen_armctl``
+follow --port PTY --arm ARM --json`` (the console script, run as benchmarks/armctl_cli.py ``popen_armctl``
 runs it) fed on its stdin as a camera pipeline would:
 
 - **latency**: with the arm at rest, one target line 2 cm from where it holds; the time from
@@ -40,14 +40,13 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
-for _p in (REPO, REPO / "tests"):  # this checkout's packages; tests/ holds the bus launcher and the CLI runner
-    if str(_p) not in sys.path:
-        sys.path.insert(0, str(_p))
+if str(REPO) not in sys.path:  # run as a script: this checkout's benchmarks package
+    sys.path.insert(0, str(REPO))
 
 import numpy as np  # noqa: E402
 
-from clihelp import TipFK, popen_armctl  # noqa: E402
-from simbus import BusHandle, start_bus  # noqa: E402
+from benchmarks.armctl_cli import TipFK, popen_armctl  # noqa: E402
+from armctl.sim.launch import BusHandle, start_bus  # noqa: E402
 
 # where each arm follows: the latency's two targets sit +-1 cm in y about the centre, the circle around it [m]
 CENTRE = {"so101": (0.2, 0.0, 0.15), "koch": (0.13, 0.0, 0.08)}

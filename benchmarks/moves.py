@@ -9,9 +9,9 @@ in two ways:
 - **chained**: one bus, the targets one after another from where the last ended.
 
 Every move runs the console script as a user does, ``armctl move X Y Z --arm
-ARM --port PTY --json`` (tests/clihelp.py ``run_armctl``: from a folder outside
+ARM --port PTY --json`` (benchmarks/armctl_cli.py ``run_armctl``: from a folder outside
 the repository, its own ``$ARMCTL_CONFIG``), and the bus is started as ``armctl
-sim-bus --control SOCK`` (tests/simbus.py ``start_bus``). A target armctl
+sim-bus --control SOCK`` (sim/launch.py ``start_bus``). A target armctl
 refuses (exit 1 with "out of reach" / "refusing") is not reachable and not
 counted. For the rest, per cell:
 
@@ -52,17 +52,16 @@ from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
-for _p in (REPO, REPO / "tests"):  # this checkout's packages; tests/ holds the bus launcher and the CLI runner
-    if str(_p) not in sys.path:
-        sys.path.insert(0, str(_p))
+if str(REPO) not in sys.path:  # run as a script: this checkout's benchmarks package
+    sys.path.insert(0, str(REPO))
 
 import numpy as np  # noqa: E402
 
 from benchmarks.bus import machine_info  # noqa: E402
-from clihelp import TipFK, run_armctl  # noqa: E402
+from benchmarks.armctl_cli import TipFK, run_armctl  # noqa: E402
 from armctl.controller.arm import Arm, RefusedError, Target, UnreachableError  # noqa: E402
 from armctl.drivers.errors import ArmError  # noqa: E402
-from simbus import BusHandle, start_bus  # noqa: E402
+from armctl.sim.launch import BusHandle, start_bus  # noqa: E402
 
 ARMS = ("so101", "koch")
 WAYS = ("fresh", "chained")

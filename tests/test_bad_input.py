@@ -15,9 +15,9 @@ from pathlib import Path
 
 import pytest
 
-from clihelp import run_armctl
+from benchmarks.armctl_cli import run_armctl
 from armctl.controller.config import load_arm
-from simbus import BusHandle, start_bus
+from armctl.sim.launch import BusHandle, start_bus
 
 SO101 = load_arm("so101")
 

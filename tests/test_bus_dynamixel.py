@@ -16,7 +16,7 @@ import serial
 
 from armctl.sim.bus import load_arm
 from motion_oracle import profile_duration
-from simbus import start_bus
+from armctl.sim.launch import start_bus
 
 ARM = load_arm("koch")
 IDS = [j.id for j in ARM.joints]

@@ -21,7 +21,7 @@ from armctl.sim.server import BusServer
 from armctl.sim.servos import VirtualServo
 from armctl.sim.tables import table
 from armctl.sim.world import World
-from simbus import start_bus
+from armctl.sim.launch import start_bus
 
 ARM = load_arm("so101")
 IDS = [j.id for j in ARM.joints]

@@ -14,7 +14,7 @@ import scservo_sdk as scs
 import serial
 
 from armctl.sim import protocol_dxl, protocol_feetech
-from simbus import start_bus
+from armctl.sim.launch import start_bus
 
 
 @pytest.fixture(scope="module")

@@ -273,7 +273,7 @@ def _seed_with_a_reversed_servo_whose_range_wraps(arm: str) -> tuple[int, str]:
 
 def _calibrate_env(home: Path) -> dict[str, str]:
     """A user's shell: no $ARMCTL_CONFIG, $HOME a folder of the test's own."""
-    from clihelp import armctl_env
+    from benchmarks.armctl_cli import armctl_env
 
     env = armctl_env(home / "unused.toml")
     for key in ("ARMCTL_CONFIG", "XDG_CONFIG_HOME"):
@@ -285,8 +285,8 @@ def _calibrate_env(home: Path) -> dict[str, str]:
 def test_a_joint_never_moved_in_the_direction_step_is_tried_three_times_then_stops(tmp_path: Path) -> None:
     """``armctl calibrate --port P --directions``, Enter pressed without moving shoulder_pan: "try 2 of 3",
     "try 3 of 3" (never "try 4 of 3"), then one line on stderr naming the joint, exit 1, nothing written."""
-    from clihelp import run_armctl
-    from simbus import start_bus
+    from benchmarks.armctl_cli import run_armctl
+    from armctl.sim.launch import start_bus
 
     out = tmp_path / "so101.toml"
     with start_bus("so101", factory_zeros="random", seed=5) as bus:  # limp at rest: shoulder_pan stays put
@@ -306,8 +306,9 @@ def test_a_servo_mounted_the_other_way_round_is_sent_to_calibrate_directions(tmp
     """``armctl calibrate --port P --no-ranges`` (no ``--directions``) on a bus whose servo turns against
     arm.toml's direction so that its range crosses the encoder wrap: exit 2, one line naming the joint
     and ``armctl calibrate --directions`` (not re-mounting the horn), nothing written."""
-    from clihelp import Hand, run_armctl
-    from simbus import start_bus
+    from benchmarks.armctl_cli import run_armctl
+    from clihelp import Hand
+    from armctl.sim.launch import start_bus
 
     seed, joint = _seed_with_a_reversed_servo_whose_range_wraps("so101")
     out = tmp_path / "so101.toml"
@@ -337,8 +338,9 @@ def test_readme_calibration_walk_through_runs_on_the_virtual_bus(tmp_path: Path)
     import subprocess
     import tomllib
 
-    from clihelp import Hand, TipFK, armctl_command, calibrate_by_hand
-    from simbus import start_bus
+    from benchmarks.armctl_cli import TipFK, armctl_command
+    from clihelp import Hand, calibrate_by_hand
+    from armctl.sim.launch import start_bus
 
     home = tmp_path / "home"
     home.mkdir()

@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clihelp import run_armctl
+from benchmarks.armctl_cli import run_armctl
 from armctl.controller import calibrate
 from armctl.controller.config import load_arm, load_user_config, write_calibration
 

@@ -19,8 +19,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clihelp import Hand, TipFK, distance_to_segment, popen_armctl, run_armctl
-from simbus import start_bus
+from benchmarks.armctl_cli import TipFK, popen_armctl, run_armctl
+from clihelp import Hand, distance_to_segment
+from armctl.sim.launch import start_bus
 
 VENDOR = {"so101": "feetech", "koch": "dynamixel"}
 TARGETS = {"so101": (0.22, 0.05, 0.12), "koch": (0.13, 0.03, 0.07)}

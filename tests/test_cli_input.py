@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from clihelp import TipFK, run_armctl
+from benchmarks.armctl_cli import TipFK, run_armctl
 from armctl.controller.config import load_arm
-from simbus import start_bus
+from armctl.sim.launch import start_bus
 
 SO101 = load_arm("so101")
 

@@ -19,11 +19,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clihelp import TipFK, armctl_command, armctl_env, outside, run_armctl
+from benchmarks.armctl_cli import TipFK, armctl_command, armctl_env, outside, run_armctl
 from armctl.controller.arm import Target
 from armctl.controller.config import load_arm
 from armctl.controller.kinematics import Chain
-from simbus import start_bus
+from armctl.sim.launch import start_bus
 
 
 def one_json_object(stdout: str) -> dict:

@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clihelp import run_armctl
+from benchmarks.armctl_cli import run_armctl
 from armctl.controller.config import load_arm, load_user_config
-from simbus import start_bus
+from armctl.sim.launch import start_bus
 
 
 def one_line(text: str) -> str:

@@ -28,7 +28,7 @@ import numpy as np
 import pytest
 import scservo_sdk
 import serial
-from simbus import BusHandle, start_bus
+from armctl.sim.launch import BusHandle, start_bus
 
 from armctl.drivers.base import ExitPolicy, RetryPolicy, ServoBus, ServoSpec
 from armctl.drivers.calibration import JointCalibration, from_lerobot

@@ -26,7 +26,7 @@ from armctl.controller.config import load_arm, write_user_config
 from armctl.controller.loop import run as run_loop
 from armctl.drivers.base import ExitPolicy, JointState, RetryPolicy, Sample, ServoBus
 from armctl.drivers.errors import CommError, ServoFault
-from simbus import BusHandle, start_bus
+from armctl.sim.launch import BusHandle, start_bus
 
 ARMS = ["so101", "koch"]
 TICK = 2 * math.pi / 4096  # [rad] one encoder tick of every servo here

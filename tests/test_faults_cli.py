@@ -22,9 +22,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clihelp import REPO, TipFK, armctl_command, armctl_env, outside, run_armctl
+from benchmarks.armctl_cli import TipFK, armctl_command, armctl_env, outside, run_armctl
+from clihelp import REPO
 from armctl.controller.config import load_arm
-from simbus import BusHandle, start_bus
+from armctl.sim.launch import BusHandle, start_bus
 
 ARMS = ["so101", "koch"]
 FAR = {"so101": ("0.25", "0.1", "0.1"), "koch": ("0.15", "0.05", "0.05")}  # 2-3 s at --speed 0.3

@@ -26,11 +26,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clihelp import TipFK, popen_armctl, run_armctl
+from benchmarks.armctl_cli import TipFK, popen_armctl, run_armctl
 from armctl.controller import connect
 from armctl.controller.config import RATE_HZ_DEFAULT, SERVO_MODELS, load_arm
 from armctl.controller.loop import STALL_STEPS
-from simbus import BusHandle, start_bus
+from armctl.sim.launch import BusHandle, start_bus
 
 # two reachable targets a few cm apart, and one out of reach (straight up, beyond the arm's length) [m]
 TARGETS = {

@@ -307,7 +307,7 @@ def test_dynamixel_broadcast_ping_scan_counts_only_valid_ping_frames(pieces: lis
 def lines() -> dict[str, tuple[Any, Any]]:
     import serial
 
-    from simbus import start_bus
+    from armctl.sim.launch import start_bus
 
     with start_bus("koch") as koch, start_bus("so101") as so101:
         out = {}

@@ -24,8 +24,8 @@ import pytest
 from armctl.controller import gripper
 from armctl.controller.config import load_arm
 from armctl.models import arm_dir
-from clihelp import TipFK, run_armctl
-from simbus import start_bus
+from benchmarks.armctl_cli import TipFK, run_armctl
+from armctl.sim.launch import start_bus
 
 ARMS = ("so101", "koch")
 PEG = 0.025  # [m] the test object's diameter

@@ -32,7 +32,7 @@ from armctl.controller.config import Settings, load_arm, write_user_config
 from armctl.controller.loop import run as run_loop
 from armctl.drivers.base import ExitPolicy, RetryPolicy
 from armctl.drivers.errors import ArmError, CommError, LimitError
-from simbus import BusHandle, start_bus
+from armctl.sim.launch import BusHandle, start_bus
 
 TICK = 2 * math.pi / 4096
 MAX_STEP = 0.05  # [rad] the loop's default per-tick step limit

@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 import pytest
-from clihelp import TipFK, run_armctl
+from benchmarks.armctl_cli import TipFK, run_armctl
 from simbus import sim_bus  # noqa: F401  (the fixture)
 
 from armctl.controller.arm import Arm, Target

@@ -20,10 +20,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clihelp import TipFK, run_armctl
+from benchmarks.armctl_cli import TipFK, run_armctl
 from armctl.controller.config import load_arm, load_user_config, write_calibration, Calibration
 from armctl.controller.kinematics import Chain
-from simbus import start_bus
+from armctl.sim.launch import start_bus
 
 TARGETS = {"so101": (0.22, 0.05, 0.12), "koch": (0.13, 0.03, 0.07)}
 # somewhere else, in joint space [deg] (gripper last): far from TARGETS, clear of the floor

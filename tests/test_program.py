@@ -12,8 +12,9 @@ import json
 from pathlib import Path
 
 import numpy as np
-from clihelp import REPO, run_armctl
-from simbus import start_bus
+from benchmarks.armctl_cli import run_armctl
+from clihelp import REPO
+from armctl.sim.launch import start_bus
 
 PICK_PLACE = REPO / "examples" / "pick_place.toml"
 PLACE = np.array([0.20, -0.06])  # [m] where pick_place.toml puts the cube (its header says so)

@@ -35,8 +35,9 @@ from pathlib import Path
 
 import pytest
 
-from clihelp import ARMCTL, Hand, calibrate_by_hand
-from simbus import BusHandle, launch
+from benchmarks.armctl_cli import ARMCTL
+from clihelp import Hand, calibrate_by_hand
+from armctl.sim.launch import BusHandle, launch
 
 REPO = Path(__file__).resolve().parents[1]
 README = REPO / "README.md"

@@ -20,9 +20,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clihelp import TipFK, run_armctl
+from benchmarks.armctl_cli import TipFK, run_armctl
 from armctl.controller.config import load_arm
-from simbus import BusHandle, start_bus
+from armctl.sim.launch import BusHandle, start_bus
 from test_faults_cli import FAR, Armctl, one_line, planned_peak_speed, wait_for_goals
 
 ARMS = ["so101", "koch"]

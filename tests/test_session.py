@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clihelp import TipFK, run_armctl
+from benchmarks.armctl_cli import TipFK, run_armctl
 from armctl.controller import connect
 from armctl.controller.arm import UnreachableError
 from armctl.drivers.errors import LimitError
-from simbus import start_bus
+from armctl.sim.launch import start_bus
 
 TARGETS = {"so101": (0.22, 0.05, 0.12), "koch": (0.13, 0.03, 0.07)}
 

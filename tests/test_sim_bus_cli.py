@@ -21,8 +21,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clihelp import Hand, armctl_command, armctl_env, run_armctl
-from simbus import start_bus
+from benchmarks.armctl_cli import armctl_command, armctl_env, run_armctl
+from clihelp import Hand
+from armctl.sim.launch import start_bus
 
 OPTIONS = ("--arm", "--speed", "--factory-zeros", "--seed", "--link", "--wire-timing", "--usb-latency-ms", "--goal-log",
            "--control", "--fault", "--hand", "--baud", "--servos", "--factory-new", "--keyframe", "--exit-on-stdin-eof")
@@ -213,6 +214,7 @@ def test_the_wire_thread_reports_a_failing_fault_and_keeps_answering() -> None:
 
     import armctl.sim.bus as simbus
     from armctl.sim.faults import FaultEngine, FaultSpec
+    from armctl.sim.server import BusServer
     from armctl.sim.world import World
 
     arm = simbus.load_arm("so101")
@@ -225,7 +227,7 @@ def test_the_wire_thread_reports_a_failing_fault_and_keeps_answering() -> None:
     reports: list[str] = []
     engine = FaultEngine()
     engine.install(FaultSpec.parse("hwerror:id=2:error=overload"))
-    bus = simbus.BusServer(world, simbus.build(arm, world), "feetech", faults=engine, report=reports.append)
+    bus = BusServer(world, simbus.build(arm, world), "feetech", faults=engine, report=reports.append)
     path = bus.open()
     wire = threading.Thread(target=bus.serve_forever, daemon=True)
     wire.start()

@@ -26,8 +26,8 @@ import numpy as np
 import pytest
 
 from browser import Browser, chromium_path
-from clihelp import TipFK, armctl_command, armctl_env, outside, popen_armctl
-from simbus import BusHandle, start_bus
+from benchmarks.armctl_cli import TipFK, armctl_command, armctl_env, outside, popen_armctl
+from armctl.sim.launch import BusHandle, start_bus
 
 try:
     import viser  # noqa: F401

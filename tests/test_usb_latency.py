@@ -27,8 +27,8 @@ from armctl.sim.wire import (
     answer_time,
 )
 from armctl.drivers.serialport import MEASURED_LATENCY_WARN_MS, latency_warning, measured_latency_ms
-from clihelp import TipFK, run_armctl
-from simbus import start_bus
+from benchmarks.armctl_cli import TipFK, run_armctl
+from armctl.sim.launch import start_bus
 
 TARGETS = {"so101": (0.22, 0.05, 0.12), "koch": (0.13, 0.03, 0.07)}
 WARNING = re.compile(r"latency timer of (\S+) seems to be about (\d+) ms .*set it to 1 ms: echo 1 \| sudo tee \S+")

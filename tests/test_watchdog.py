@@ -15,10 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clihelp import run_armctl
+from benchmarks.armctl_cli import run_armctl
 from armctl.drivers.dynamixel import WATCHDOG_MS, WATCHDOG_UNIT_MS
 from armctl.sim.tables import Reg, table
-from simbus import BusHandle, start_bus
+from armctl.sim.launch import BusHandle, start_bus
 from test_faults_cli import FAR, Armctl, wait_for_goals
 
 ADDR_WATCHDOG = table("xl430-w250").spec(Reg.BUS_WATCHDOG).address

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from clihelp import run_armctl
+from benchmarks.armctl_cli import run_armctl
 
 ARMS = ["so101", "koch"]
 
