@@ -14,6 +14,7 @@ import math
 import pytest
 
 from benchmarks import bus as bench
+from benchmarks import bus_report
 
 # A starved machine may make the driver give up on a reply (after its retries): that is load, not a
 # wrong value, so a cell may end on a CommError; any other error fails the test.
@@ -61,10 +62,10 @@ def test_loop_at_100_hz_over_the_virtual_bus(vendor: str, tmp_path) -> None:
     assert cell.cpu_per_tick > 0 and math.isfinite(cell.peer_cpu_per_tick)
 
     machine = bench.machine_info()
-    text = bench.format_report(machine, [r], 0.5)
+    text = bus_report.format_report(machine, [r], 0.5)
     assert vendor in text and f"{s.total} B" in text and r.verdict in text
     path = tmp_path / "bus.json"
-    path.write_text(json.dumps(bench.to_json(machine, [r], 0.5)))
+    path.write_text(json.dumps(bus_report.to_json(machine, [r], 0.5)))
     saved = json.loads(path.read_text())
     assert saved["results"][0]["sizes"]["total"] == s.total
     assert saved["results"][0]["cells"][0]["ticks"] == cell.ticks
