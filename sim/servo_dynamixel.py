@@ -26,6 +26,11 @@ _DXL_GOAL_LIMITS = ((Reg.GOAL_PWM, Reg.PWM_LIMIT), (Reg.GOAL_CURRENT, Reg.CURREN
 DXL_TIME_PROFILE = 0x04  # Drive Mode bit 2: time-based profile (e-Manual "Drive Mode(10)")
 DXL_TIME_PROFILE_MAX = 32_737  # [ms] largest Profile Velocity/Acceleration of a time-based profile
 BUS_WATCHDOG_UNIT = 0.020  # [s] per Bus Watchdog(98) count
+# After the status packet that answers a Reboot instruction (ROBOTIS e-Manual, Protocol 2.0, "Reboot
+# (0x08)": the status comes first, then the device restarts) a Dynamixel answers nothing while it
+# restarts: "about 0.4 seconds" on XC330 servos (ROBOTIS-GIT/emanual issue 1698, measured; ROBOTIS
+# documents no figure). [s] of simulation time, the servo's own clock.
+REBOOT_SILENCE_S = 0.4
 
 
 class DynamixelRules(VendorRules):

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from armctl.sim import motors
-from armctl.sim.servo_dynamixel import DynamixelRules
+from armctl.sim.servo_dynamixel import REBOOT_SILENCE_S, DynamixelRules
 from armctl.sim.servo_feetech import FeetechRules
 from armctl.sim.servo_present import PresentRegisters
 from armctl.sim.servo_vendor import TWO_PI, VendorRules, WorldLike, WriteResult
@@ -50,11 +50,6 @@ _TORQUE_LIMIT_REGS = frozenset({Reg.TORQUE_LIMIT, Reg.GOAL_PWM, Reg.GOAL_CURRENT
 _GAIN_REGS = frozenset({Reg.POSITION_P_GAIN, Reg.POSITION_I_GAIN, Reg.POSITION_D_GAIN})
 _PROTECTION_REGS = frozenset({Reg.SHUTDOWN, Reg.UNLOADING_CONDITION, Reg.OVERLOAD_TORQUE, Reg.PROTECTION_TIME,
                               Reg.TEMPERATURE_LIMIT, Reg.MAX_VOLTAGE_LIMIT, Reg.MIN_VOLTAGE_LIMIT})
-# After the status packet that answers a Reboot instruction (ROBOTIS e-Manual, Protocol 2.0, "Reboot
-# (0x08)": the status comes first, then the device restarts) a Dynamixel answers nothing while it
-# restarts: "about 0.4 seconds" on XC330 servos (ROBOTIS-GIT/emanual issue 1698, measured; ROBOTIS
-# documents no figure). [s] of simulation time, the servo's own clock.
-REBOOT_SILENCE_S = 0.4
 
 
 @dataclass(frozen=True)
@@ -74,22 +69,6 @@ class GoalEvent:
     q: float
     q_applied: float | None
     via: str
-
-
-@dataclass(frozen=True)
-class MotorFigures:
-    """Physical figures the register layer needs: stall torque [N·m], stall current [A]."""
-
-    stall_torque: float
-    stall_current: float
-
-
-def _default_firmware() -> tuple[Callable[..., tuple[float, float, float]], Callable[[str], MotorFigures]]:
-    def figures(key: str) -> MotorFigures:
-        spec = motors.motor_spec(key)
-        return MotorFigures(stall_torque=float(spec.stall_torque), stall_current=float(spec.stall_current))
-
-    return motors.gains_from_registers, figures
 
 
 class VirtualServo:
@@ -113,8 +92,6 @@ class VirtualServo:
         factory_zero: float,
         mount_sign: int = 1,
         travel_per_turn: float = 2.0 * math.pi,
-        gains_from_registers: Callable[..., tuple[float, float, float]] | None = None,
-        motor_figures: Callable[[str], MotorFigures] | None = None,
         on_goal: Callable[[GoalEvent], None] | None = None,
     ) -> None:
         if mount_sign not in (1, -1):
@@ -127,14 +104,9 @@ class VirtualServo:
         if not travel_per_turn > 0:
             raise ValueError(f"travel_per_turn must be > 0, got {travel_per_turn!r}")
         self.scale = travel_per_turn / TWO_PI  # joint units per servo-shaft radian
-        if gains_from_registers is None or motor_figures is None:
-            g, f = _default_firmware()
-            gains_from_registers = gains_from_registers or g
-            motor_figures = motor_figures or f
-        self._gains = gains_from_registers
-        figures = motor_figures(table.model_key)
-        self.stall_torque = figures.stall_torque
-        self.stall_current = figures.stall_current
+        motor = motors.motor_spec(table.model_key)
+        self.stall_torque = float(motor.stall_torque)  # [N·m]
+        self.stall_current = float(motor.stall_current)  # [A]
         self.on_goal = on_goal
         # looked up on every register access: the table's own dict, each register's range, the byte order
         self._specs = table.registers
@@ -354,7 +326,7 @@ class VirtualServo:
         return min(max(0.0, frac), 1.0)
 
     def _gains_si(self) -> tuple[float, float, float]:
-        return self._gains(
+        return motors.gains_from_registers(
             self.table.model_key,
             self.get(Reg.POSITION_P_GAIN),
             self.get(Reg.POSITION_I_GAIN),
