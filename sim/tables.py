@@ -701,11 +701,3 @@ def table(model_key: str) -> ControlTable:
         return TABLES[model_key.lower()]
     except KeyError:
         raise KeyError(f"unknown servo model {model_key!r}; known: {', '.join(MODEL_KEYS)}") from None
-
-
-def table_by_number(vendor: Vendor, model_number: int) -> ControlTable | None:
-    """The table of a vendor's model number (as a ping reports it), or None."""
-    for t in TABLES.values():
-        if t.vendor is vendor and t.model_number == model_number:
-            return t
-    return None

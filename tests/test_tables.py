@@ -12,11 +12,9 @@ from armctl.sim.tables import (
     Area,
     Encoding,
     Reg,
-    Vendor,
     decode_value,
     encode_value,
     table,
-    table_by_number,
 )
 
 # (model, register, address, size, area, access) straight from the e-Manual / Feetech memory tables.
@@ -170,12 +168,6 @@ def test_unknown_model_lists_the_known_ones():
         table("ax12")
     with pytest.raises(KeyError, match="sts3215 has no register PROFILE_VELOCITY"):
         table("sts3215").spec(Reg.PROFILE_VELOCITY)
-
-
-def test_model_numbers_identify_the_table():
-    assert table_by_number(Vendor.FEETECH, 777).model_key == "sts3215"
-    assert table_by_number(Vendor.DYNAMIXEL, 1060).model_key == "xl430-w250"
-    assert table_by_number(Vendor.DYNAMIXEL, 777) is None
 
 
 def test_every_firmware_motor_has_a_table_of_its_vendor():
