@@ -12,19 +12,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from armctl.sim.firmware import (
-    ERRORS,
-    MOTORS,
-    ServoBank,
-    error_mask,
-    error_words,
-    gains_from_registers,
-    motor_spec,
-    motor_torque,
-    profile_duration,
-    profile_step,
-    torque_speed_limit,
-)
+from armctl.sim.firmware import ERRORS, ServoBank, error_mask, error_words
+from armctl.sim.motors import MOTORS, gains_from_registers, motor_spec
+from armctl.sim.profile import profile_step
+from motion_oracle import motor_torque, profile_duration, torque_speed_limit
 
 DT = 0.001  # [s]
 

@@ -24,8 +24,8 @@ import pytest
 from armctl.controller import gripper
 from armctl.controller.config import load_arm
 from armctl.models import arm_dir
-from clihelp import TipFK, run_armctl
-from simbus import start_bus
+from benchmarks.armctl_cli import TipFK, run_armctl
+from armctl.sim.launch import start_bus
 
 ARMS = ("so101", "koch")
 PEG = 0.025  # [m] the test object's diameter
@@ -286,7 +286,7 @@ def test_a_bad_gripper_table_names_file_and_key(change: str, says: str, tmp_path
 # ------------------------------------------------------------------ the cube scene
 def scene_model(arm: str) -> mujoco.MjModel:
     from armctl.models import scene_path
-    from armctl.sim.world import load_model
+    from armctl.sim.mjcf import load_model
 
     return load_model(load_arm(arm).mjcf, scene_path("cube"))
 

@@ -5,18 +5,16 @@ from __future__ import annotations
 import pytest
 from hypothesis import given, strategies as st
 
-from armctl.sim import firmware
+from armctl.sim import motors
 from armctl.sim.tables import (
     TABLES,
     Access,
     Area,
     Encoding,
     Reg,
-    Vendor,
     decode_value,
     encode_value,
     table,
-    table_by_number,
 )
 
 # (model, register, address, size, area, access) straight from the e-Manual / Feetech memory tables.
@@ -172,14 +170,8 @@ def test_unknown_model_lists_the_known_ones():
         table("sts3215").spec(Reg.PROFILE_VELOCITY)
 
 
-def test_model_numbers_identify_the_table():
-    assert table_by_number(Vendor.FEETECH, 777).model_key == "sts3215"
-    assert table_by_number(Vendor.DYNAMIXEL, 1060).model_key == "xl430-w250"
-    assert table_by_number(Vendor.DYNAMIXEL, 777) is None
-
-
 def test_every_firmware_motor_has_a_table_of_its_vendor():
-    for key, spec in firmware.MOTORS.items():
+    for key, spec in motors.MOTORS.items():
         assert table(key).vendor.value == spec.vendor
         assert table(key).ticks_per_turn == pytest.approx(spec.ticks_per_turn)
 
