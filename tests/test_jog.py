@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clihelp import TipFK, armctl_command, armctl_env, outside, run_armctl
-from simbus import start_bus
+from armctl.sim.launch import start_bus
+from benchmarks.armctl_cli import TipFK, armctl_command, armctl_env, outside, run_armctl
 
 STEP = 0.005  # the default step [m] (armctl.controller.jog.DEFAULT_STEP), as the user sees it in --help
 # How far [m] the tip may end from the steps asked: the loop settles the tip within 0.5 mm of its goal

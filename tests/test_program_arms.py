@@ -13,8 +13,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clihelp import TipFK, run_armctl
-from simbus import BusHandle, start_bus
+from armctl.sim.launch import BusHandle, start_bus
+from benchmarks.armctl_cli import TipFK, run_armctl
 
 LEFT = (0.20, 0.05, 0.15)  # [m] the SO-101's target
 RIGHT = (0.15, -0.03, 0.10)  # [m] the Koch's

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from armctl.controller.config import load_arm
-from clihelp import TipFK, popen_armctl, run_armctl
-from simbus import BusHandle, start_bus
+from armctl.sim.launch import BusHandle, start_bus
+from benchmarks.armctl_cli import TipFK, popen_armctl, run_armctl
 
 STEADY = 5e-3  # [m] the follower's tip from the leader's, in steady state (issue 14's goal)
 
