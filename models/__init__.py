@@ -3,8 +3,6 @@
 from importlib.resources import files
 from pathlib import Path
 
-DEFAULT_ARM = "so101"
-
 
 def arm_dir(name: str) -> Path:
     """Folder of a shipped arm model [path]; raises ``KeyError`` listing the known arms."""

@@ -64,7 +64,6 @@ import sys
 import termios
 import threading
 import time
-import tomllib
 import tty
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -73,7 +72,7 @@ from typing import Any
 
 import numpy as np
 
-from armctl.models import scene_path
+from armctl.models import armtoml, scene_path
 from armctl.sim import protocol_dxl, protocol_feetech
 from armctl.sim.control import ControlServer, GoalLog
 from armctl.sim.faults import KEYS, FaultEngine, FaultKind, FaultSpec
@@ -109,7 +108,7 @@ class JointEntry:
     name: str
     id: int
     servo: str
-    zero_ticks: float
+    zero_ticks: int
     direction: int
     travel_per_turn: float = 2.0 * math.pi  # [rad] per servo turn; a slide's metres_per_turn [m]
 
@@ -129,23 +128,14 @@ class ArmEntry:
 
 def load_arm(arm: str | Path) -> ArmEntry:
     """Read ``models/<arm>/arm.toml`` (an arm name, a folder or the toml path)."""
-    p = Path(arm)
-    if p.suffix == ".toml":
-        path = p
-    elif p.is_dir():
-        path = p / "arm.toml"
-    else:
-        from armctl.models import arm_dir
-
-        path = arm_dir(str(arm)) / "arm.toml"
-    with open(path, "rb") as f:
-        cfg = tomllib.load(f)
+    path = armtoml.locate(arm)
+    cfg = armtoml.read(path)
     try:
         a = cfg["arm"]
         vendor = Vendor(str(a["vendor"]).lower())
         joints = tuple(
             JointEntry(name=str(j["name"]), id=int(j["id"]), servo=str(j["servo"]).lower(),
-                       zero_ticks=float(j.get("zero_ticks", 2048)), direction=int(j.get("direction", 1)),
+                       zero_ticks=int(j.get("zero_ticks", 2048)), direction=int(j.get("direction", 1)),
                        travel_per_turn=float(j.get("metres_per_turn", 2.0 * math.pi)))
             for j in cfg["joint"]
         )

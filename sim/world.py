@@ -25,7 +25,6 @@ from __future__ import annotations
 import math
 import threading
 import time
-import tomllib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -240,16 +239,10 @@ class World:
         Reads ``[arm].mjcf`` and the ``[[joint]]`` names, servo keys and
         ``metres_per_turn`` (slide joints: transmission 2π / metres_per_turn).
         """
-        p = Path(arm)
-        if p.suffix == ".toml":
-            toml_path = p
-        elif p.is_dir():
-            toml_path = p / "arm.toml"
-        else:
-            from armctl.models import arm_dir
-            toml_path = arm_dir(str(arm)) / "arm.toml"
-        with open(toml_path, "rb") as f:
-            cfg = tomllib.load(f)
+        from armctl.models import armtoml
+
+        toml_path = armtoml.locate(arm)
+        cfg = armtoml.read(toml_path)
         try:
             mjcf = toml_path.parent / cfg["arm"]["mjcf"]
             joints = [j["name"] for j in cfg["joint"]]
