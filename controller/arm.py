@@ -24,18 +24,12 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from armctl.controller import checks, ik, loop, trajectory
-from armctl.controller.config import (
-    SERVO_MODELS,
-    SERVO_STIFFNESS,
-    ArmConfig,
-    SlideCalibration,
-    UserConfig,
-    load_arm,
-    load_user_config,
-)
+from armctl.controller.config import ArmConfig, UserConfig, load_arm, load_user_config
 from armctl.controller.kinematics import Chain
 from armctl.drivers.base import ExitPolicy, ServoBus
+from armctl.drivers.calibration import SlideCalibration
 from armctl.drivers.errors import ArmError, ConfigError, LimitError, ModelError
+from armctl.drivers.tables import servo_model
 
 # IK settings for commanding a real arm: a generous budget (one solve per move)
 # and several solutions so the one nearest the present pose is taken.
@@ -176,9 +170,9 @@ class Arm:
         self.limits = trajectory.JointLimits(
             self.lower, self.upper, config.max_velocity, config.max_acceleration, config.joint_names
         )
-        self.stall = np.array([SERVO_MODELS[j.servo].stall_torque for j in config.joints])
+        self.stall = np.array([servo_model(j.servo).stall_torque for j in config.joints])
         # feed-forward of the servos' sag under gravity (trimmed while settling)
-        stiffness = np.array([SERVO_STIFFNESS[j.servo] for j in config.joints])
+        stiffness = np.array([servo_model(j.servo).stiffness for j in config.joints])
         self.sag_offset = checks.sag_offset(self.chain.model, config.joint_names, stiffness)
 
     @classmethod

@@ -9,8 +9,12 @@ function that reads raw Present Position ticks (bus order) and functions to
 talk to the user, so the procedure runs the same against a real arm, the
 virtual bus or a test's fake.
 
-Units: angles [rad] (a slide joint's "angle" is a displacement [m]); raw
-positions [ticks].
+Units: angles [rad] (a slide joint's "angle" is a displacement [m]). The raw
+positions [ticks] read here are the data a calibration is made of (the zero
+pose's ticks become ``zero_ticks`` in the user's file), so this step sees
+them; every conversion of them to an angle goes through
+``drivers.calibration`` (a provisional record around the zero pose), none is
+computed here.
 """
 
 from __future__ import annotations
@@ -23,7 +27,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from armctl.controller.config import SERVO_MODELS, ArmConfig, Calibration, JointOverride
+from armctl.controller.config import ArmConfig, Calibration, JointOverride
+from armctl.drivers.calibration import around_zero, in_one_turn
 from armctl.drivers.errors import ArmError, ConfigError
 
 # What the zero pose looks like, for the shipped arms (models/README.md); other
@@ -143,11 +148,16 @@ def positive_direction_hint(config: ArmConfig, joint: str) -> str:
 @dataclass(frozen=True)
 class _Joint:
     name: str
-    ticks_per_turn: int
-    per_turn: float  # joint travel per servo turn [rad or m]
+    servo: str  # model key of the drivers' table
+    metres_per_turn: float | None  # a slide's travel per servo turn [m]; None on a hinge
     mj_lower: float
     mj_upper: float
     nominal_direction: int
+
+    @property
+    def per_turn(self) -> float:
+        """Joint travel per servo turn [rad or m]."""
+        return 2.0 * math.pi if self.metres_per_turn is None else self.metres_per_turn
 
 
 def _joints(config: ArmConfig) -> list[_Joint]:
@@ -156,15 +166,13 @@ def _joints(config: ArmConfig) -> list[_Joint]:
     for j in config.joints:
         jid = m.joint(j.name).id
         lo, hi = (float(x) for x in m.jnt_range[jid]) if m.jnt_limited[jid] else (j.lower, j.upper)
-        tpt = SERVO_MODELS[j.servo].ticks_per_turn
-        out.append(_Joint(j.name, tpt, j.metres_per_turn or 2.0 * math.pi, lo, hi, j.direction))
+        out.append(_Joint(j.name, j.servo, j.metres_per_turn, lo, hi, j.direction))
     return out
 
 
 def _angle(j: _Joint, ticks: int, zero: int, direction: int) -> float:
     """Raw ticks -> joint angle, the one-turn wrap resolved towards 0 (the zero pose)."""
-    q = direction * (int(ticks) - zero) * j.per_turn / j.ticks_per_turn
-    return q - j.per_turn * round(q / j.per_turn)
+    return around_zero(j.servo, int(zero), direction, j.metres_per_turn).ticks_to_rad(int(ticks))
 
 
 class _Sampler:
@@ -172,7 +180,8 @@ class _Sampler:
 
     def __init__(self, read: Callable[[], np.ndarray], joints: list[_Joint], zero: np.ndarray,
                  directions: np.ndarray, period: float) -> None:
-        self.read, self.joints, self.zero, self.directions, self.period = read, joints, zero, directions, period
+        self.read, self.joints, self.period = read, joints, period
+        self.cals = [around_zero(j.servo, int(z), int(s), j.metres_per_turn) for j, z, s in zip(joints, zero, directions)]
         self.lo = np.full(len(joints), np.inf)
         self.hi = np.full(len(joints), -np.inf)
         self.error: BaseException | None = None
@@ -193,7 +202,7 @@ class _Sampler:
                     return
                 self._stop.wait(self.period)
                 continue
-            q = np.array([_angle(j, t, z, s) for j, t, z, s in zip(self.joints, ticks, self.zero, self.directions)])
+            q = np.array([c.ticks_to_rad(int(t)) for c, t in zip(self.cals, ticks)])
             self.lo, self.hi = np.minimum(self.lo, q), np.maximum(self.hi, q)
             self.samples += 1
             self._stop.wait(self.period)
@@ -229,7 +238,7 @@ def run(
     for line in describe_zero_pose(config):
         say(f"  {line}")
     ask("Hold it there, then press Enter.")
-    zero = np.asarray(read_raw(), dtype=np.int64) % np.array([j.ticks_per_turn for j in joints])
+    zero = np.array([in_one_turn(j.servo, t) for j, t in zip(joints, read_raw())], dtype=np.int64)
     dirs = np.array([j.nominal_direction for j in joints], dtype=int)
     source = ["arm.toml"] * n
     if directions:

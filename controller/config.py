@@ -8,8 +8,11 @@ messages that name the file, the key and the value, and hands the drivers
 their ``ServoSpec`` records.
 
 Units: joint values in rad (hinges) or m (slides); velocities [rad/s] or
-[m/s]; accelerations [rad/s^2] or [m/s^2]; torques [N·m]; raw positions in
-servo ticks (``_ticks``).
+[m/s]; accelerations [rad/s^2] or [m/s^2]; torques [N·m]. The servo models'
+facts (resolution, speed, torque) come from the drivers' table
+(``drivers.tables.servo_model``) and the records that turn raw ticks into SI
+from ``drivers.calibration``; ``zero_ticks`` is raw encoder data, passed to
+the drivers as it is.
 
 User config lookup: ``$ARMCTL_CONFIG`` (one file) if set, else
 ``$XDG_CONFIG_HOME/armctl/<arm>.toml``, else ``~/.config/armctl/<arm>.toml``.
@@ -48,74 +51,24 @@ from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import MappingProxyType
-from typing import Any, Literal, NamedTuple
+from typing import Any, Literal
 
 import mujoco
 import numpy as np
 
 from armctl import models
 from armctl.drivers.base import ExitPolicy, ServoSpec
-from armctl.drivers.calibration import JointCalibration
+from armctl.drivers.calibration import for_servo
 from armctl.drivers.errors import ConfigError
-from armctl.drivers.tables import ALL_MODELS
+from armctl.drivers.tables import servo_model
 
 IKMode = Literal["position", "axis", "pose"]
 Vendor = Literal["feetech", "dynamixel"]
-
-RPM = 2.0 * math.pi / 60.0  # [rad/s] per rpm
-KGCM = 9.80665e-2  # [N·m] per kg·cm
-
-
-class ServoModel(NamedTuple):
-    """Datasheet figures of a servo model: stall torque [N·m] and no-load speed [rad/s]
-    at the nominal voltage, encoder resolution [ticks/turn]."""
-
-    vendor: Vendor
-    model_number: int
-    stall_torque: float
-    no_load_speed: float
-    ticks_per_turn: float
-
-
-def _ticks(key: str) -> float:
-    """Encoder resolution [ticks/turn] of a servo model, from the drivers' tables (one source)."""
-    return ALL_MODELS[key].ticks_per_turn
-
-
-SERVO_MODELS: Mapping[str, ServoModel] = MappingProxyType(
-    {
-        "sts3215": ServoModel("feetech", 777, 2.94, 45.0 * RPM, _ticks("sts3215")),  # 12 V: 30 kg·cm
-        "sts3250": ServoModel("feetech", 2825, 50.0 * KGCM, math.radians(60.0) / 0.133, _ticks("sts3250")),  # 12 V
-        "scs0009": ServoModel("feetech", 1284, 2.3 * KGCM, math.radians(60.0) / 0.1, _ticks("scs0009")),  # 6 V
-        "xl330-m288": ServoModel("dynamixel", 1200, 0.52, 103.0 * RPM, _ticks("xl330-m288")),  # 5 V
-        "xl330-m077": ServoModel("dynamixel", 1190, 0.228, 383.0 * RPM, _ticks("xl330-m077")),  # 5 V
-        "xl430-w250": ServoModel("dynamixel", 1060, 1.4, 57.0 * RPM, _ticks("xl430-w250")),  # 11.1 V
-        "xm430-w350": ServoModel("dynamixel", 1020, 4.1, 46.0 * RPM, _ticks("xm430-w350")),  # 12 V
-    }
-)
-
-# Position stiffness at the factory PID gains [N·m/rad]: P-only servos hold a
-# load tau short of the goal by tau / stiffness, which the control loop feeds
-# forward. Figures from the vendors' gain scaling (Dynamixel KPP = P/128 per
-# tick at 885 = full PWM; Feetech STS duty = P * error_ticks / 4000) times the
-# stall torque: STS3215 P=32, SCS0009 P=15, XL330 P=400, XL430 P=640, XM430 P=800.
-SERVO_STIFFNESS: Mapping[str, float] = MappingProxyType(
-    {
-        "sts3215": 15.3,
-        "sts3250": 25.6,
-        "scs0009": 0.16,
-        "xl330-m288": 1.20,
-        "xl330-m077": 0.52,
-        "xl430-w250": 5.16,
-        "xm430-w350": 18.9,
-    }
-)
 
 VELOCITY_FRACTION = 0.8  # default max velocity: this fraction of the no-load speed
 ACCELERATION_TIME = 0.2  # [s] default max acceleration reaches max velocity in this time
 
 PROTOCOLS: Mapping[str, tuple[str, ...]] = MappingProxyType({"feetech": ("sts", "scs"), "dynamixel": ("2.0",)})
-SERVO_PROTOCOL = MappingProxyType({"sts3215": "sts", "sts3250": "sts", "scs0009": "scs"})
 BAUDS: Mapping[str, tuple[int, ...]] = MappingProxyType(
     {
         "feetech": (1_000_000, 500_000, 250_000, 128_000, 115_200, 76_800, 57_600, 38_400, 19_200),
@@ -146,32 +99,6 @@ POSE_NAME_RULE = "a simple identifier: letters, digits and _, not starting with 
 
 
 # ---------------------------------------------------------------- records
-@dataclass(frozen=True)
-class SlideCalibration(JointCalibration):
-    """Calibration of a servo driving a slide joint: the "angle" is a displacement [m].
-
-    ``q = direction * (ticks - zero_ticks) * metres_per_turn / ticks_per_turn``;
-    lower/upper [m]; the one-turn wrap is one ``metres_per_turn`` of travel.
-    """
-
-    metres_per_turn: float = 0.0
-
-    def __post_init__(self) -> None:
-        super().__post_init__()
-        if not (math.isfinite(self.metres_per_turn) and self.metres_per_turn > 0):
-            raise ConfigError(f"metres_per_turn must be a positive length [m], got {self.metres_per_turn!r}")
-
-    @property
-    def rad_per_tick(self) -> float:  # [m] per tick here
-        return self.metres_per_turn / self.ticks_per_turn
-
-    def ticks_to_rad(self, ticks: int) -> float:
-        """Raw ticks -> displacement [m], taking the one-turn wrap nearest the calibrated range."""
-        q = self.direction * (int(ticks) - self.zero_ticks) * self.rad_per_tick
-        mid = 0.5 * (self.lower + self.upper)
-        return q - self.metres_per_turn * round((q - mid) / self.metres_per_turn)
-
-
 @dataclass(frozen=True)
 class JointConfig:
     """One servo joint of an arm.
@@ -369,11 +296,10 @@ class ArmConfig:
             direction = j.direction if o.direction is None else o.direction
             lower = j.lower if o.lower is None else o.lower
             upper = j.upper if o.upper is None else o.upper
-            ticks = SERVO_MODELS[j.servo].ticks_per_turn
             # name the file a bad value came from: the user's calibration or arm.toml
             overridden = any(getattr(o, k) is not None for k in CALIBRATION_KEYS)
             file, sec = (where, f"[calibration.{j.name}]") if overridden else (str(self.path), f"[[joint]] {j.name!r}")
-            _check_int(file, sec, "zero_ticks", zero, 0, ticks - 1)
+            _check_int(file, sec, "zero_ticks", zero, 0, servo_model(j.servo).positions - 1)
             _check_direction(file, sec, direction)
             for key, v in (("lower", lower), ("upper", upper)):
                 _check_number(file, sec, key, v)
@@ -385,11 +311,11 @@ class ArmConfig:
                     f"{file}: {sec} limits [{lower}, {upper}] go beyond the model's range "
                     f"[{lo_m:.6g}, {hi_m:.6g}] in {self.mjcf.name}"
                 )
-            if j.metres_per_turn is not None:
-                jc: JointCalibration = SlideCalibration(int(zero), int(direction), float(lower), float(upper), ticks, float(j.metres_per_turn))
-            else:
-                jc = JointCalibration(int(zero), int(direction), float(lower), float(upper), ticks)
-            _check_no_wrap(f"{file}: {sec}", jc)
+            jc = for_servo(j.servo, zero, direction, lower, upper, j.metres_per_turn)
+            try:
+                jc.check_no_wrap()
+            except ConfigError as e:
+                raise ConfigError(f"{file}: {sec}: {e}") from None
             specs.append(ServoSpec(joint=j.name, id=j.id, model=j.servo, calibration=jc))
         return specs
 
@@ -486,18 +412,6 @@ def _check_keys(file: str | Path, section: str, table: object, allowed: tuple[st
         if key not in table:
             raise ConfigError(f"{_where(file, section)}: missing key {key!r}")
     return table
-
-
-def _check_no_wrap(where: str, c: JointCalibration) -> None:
-    """Both limits must map inside one encoder turn (0..ticks_per_turn-1) without crossing the wrap."""
-    for q in (c.lower, c.upper):
-        raw = c.zero_ticks + c.direction * q / c.rad_per_tick
-        if not -0.5 <= raw < c.ticks_per_turn - 0.5:
-            raise ConfigError(
-                f"{where}: limit {q:.6g} maps to raw position {raw:.0f} with zero_ticks = "
-                f"{c.zero_ticks}, direction = {c.direction}: outside 0..{c.ticks_per_turn - 1} (the range "
-                "crosses the encoder wrap); recalibrate or narrow the limits"
-            )
 
 
 # ---------------------------------------------------------------- MJCF
@@ -657,17 +571,18 @@ def _parse_joint(path: Path, i: int, raw: object, m: mujoco.MjModel, mjcf: Path,
         )
     sid = _check_int(path, sec, "id", j["id"], 0, 252)
     servo = _check_str(path, sec, "servo", j["servo"])
-    if servo not in SERVO_MODELS:
-        raise ConfigError(f"{_where(path, sec)} key 'servo': unknown servo model {servo!r}; known: {', '.join(SERVO_MODELS)}")
-    spec = SERVO_MODELS[servo]
+    try:
+        spec = servo_model(servo)
+    except ConfigError as e:
+        raise ConfigError(f"{_where(path, sec)} key 'servo': {e}") from None
     if spec.vendor != vendor:
         raise ConfigError(f"{_where(path, sec)} key 'servo': {servo!r} is a {spec.vendor} servo, but the arm's vendor is {vendor!r}")
-    if servo in SERVO_PROTOCOL and SERVO_PROTOCOL[servo] != protocol:
+    if spec.protocol != protocol:
         raise ConfigError(
-            f"{_where(path, sec)} key 'servo': {servo!r} speaks protocol {SERVO_PROTOCOL[servo]!r}, but the arm's protocol is {protocol!r}"
+            f"{_where(path, sec)} key 'servo': {servo!r} speaks protocol {spec.protocol!r}, but the arm's protocol is {protocol!r}"
         )
     direction = _check_direction(path, sec, j["direction"])
-    zero = _check_int(path, sec, "zero_ticks", j["zero_ticks"], 0, spec.ticks_per_turn - 1)
+    zero = _check_int(path, sec, "zero_ticks", j["zero_ticks"], 0, spec.positions - 1)
 
     mpt: float | None = None
     if kind == slide:

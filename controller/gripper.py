@@ -30,9 +30,10 @@ from typing import TYPE_CHECKING, Literal
 import mujoco
 import numpy as np
 
-from armctl.controller.config import SERVO_MODELS, SERVO_STIFFNESS, ArmConfig, GripperConfig
+from armctl.controller.config import ArmConfig, GripperConfig
 from armctl.drivers.base import ServoBus
 from armctl.drivers.errors import ConfigError
+from armctl.drivers.tables import servo_model
 
 Action = Literal["open", "close", "width"]
 
@@ -194,7 +195,7 @@ class GripResult:
 
 def grip_fraction(config: ArmConfig, geometry: JawGeometry, force: float | None) -> float:
     """The grip torque as a fraction of the gripper servo's stall torque, for ``force`` [N] (None: the default)."""
-    stall = SERVO_MODELS[config.joint(geometry.joint).servo].stall_torque
+    stall = servo_model(config.joint(geometry.joint).servo).stall_torque
     if force is None:
         return DEFAULT_GRIP_FRACTION
     most = MAX_GRIP_FRACTION * stall / geometry.lever
@@ -222,8 +223,9 @@ def grip(bus: ServoBus, config: ArmConfig, geometry: JawGeometry, action: Action
         assert width is not None
         target = float(np.clip(geometry.angle(width), lo, hi))
     servo = config.joint(geometry.joint).servo
-    stall = SERVO_MODELS[servo].stall_torque
-    press = frac * stall / SERVO_STIFFNESS[servo]  # [rad] the goal held beyond the jaw for the grip torque
+    model = servo_model(servo)
+    stall = model.stall_torque
+    press = frac * stall / model.stiffness  # [rad] the goal held beyond the jaw for the grip torque
 
     bus.torque(True)
     current_limited = bus.set_current_limit(i, frac)

@@ -1,11 +1,15 @@
-"""Per-joint calibration records and the pure tick <-> radian conversions.
+"""Per-joint calibration records and the pure tick <-> SI conversions: the one place they happen.
 
 A joint's raw servo position ``ticks`` maps to its angle ``q`` [rad] by
 
     q = direction * (ticks - zero_ticks) * 2*pi / ticks_per_turn
 
-Round, never truncate; wrap at one turn is resolved towards the calibrated
-range; anything outside the range is refused, never wrapped silently.
+and a slide joint's displacement [m] by the same with ``metres_per_turn`` in
+place of 2*pi (:class:`SlideCalibration`). Round, never truncate; wrap at one
+turn is resolved towards the calibrated range; anything outside the range is
+refused, never wrapped silently. :func:`for_servo` builds the record of a
+servo model from the drivers' table, so nothing above the drivers needs its
+resolution.
 
 Also here: whole-arm (vectorised) conversions and the import of LeRobot
 calibration files (``from_lerobot``; its docstring states the mapping).
@@ -24,6 +28,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from armctl.drivers.errors import ConfigError, LimitError
+from armctl.drivers.tables import servo_model
 
 
 @dataclass(frozen=True)
@@ -32,14 +37,17 @@ class JointCalibration:
 
     zero_ticks: raw position [ticks] at q = 0; direction: +1 or -1 (sign of
     rad per tick); ticks_per_turn: encoder resolution [ticks/turn];
-    lower/upper: joint limits [rad].
+    lower/upper: joint limits [rad]; positions: raw positions the servo
+    reports (None: one whole turn, as a magnetic encoder; 1024 over 300 deg
+    on a potentiometer servo).
     """
 
     zero_ticks: int
     direction: int
     lower: float
     upper: float
-    ticks_per_turn: int = 4096
+    ticks_per_turn: float = 4096
+    positions: int | None = None
 
     def __post_init__(self) -> None:
         if self.direction not in (1, -1):
@@ -50,18 +58,27 @@ class JointCalibration:
             raise ConfigError(f"limits must be finite with lower < upper, got [{self.lower}, {self.upper}]")
 
     @property
-    def rad_per_tick(self) -> float:
-        return 2.0 * math.pi / self.ticks_per_turn
+    def per_turn(self) -> float:
+        """Joint travel per servo turn [rad]."""
+        return 2.0 * math.pi
+
+    @property
+    def rad_per_tick(self) -> float:  # [m] per tick on a slide
+        return self.per_turn / self.ticks_per_turn
+
+    @property
+    def max_ticks(self) -> int:
+        """The largest raw position the servo reports [ticks]."""
+        return (self.positions if self.positions is not None else math.ceil(self.ticks_per_turn)) - 1
 
     def ticks_to_rad(self, ticks: int) -> float:
         """Raw ticks -> angle [rad], taking the one-turn wrap nearest the calibrated range."""
         q = self.direction * (int(ticks) - self.zero_ticks) * self.rad_per_tick
         mid = 0.5 * (self.lower + self.upper)
-        turn = 2.0 * math.pi
-        return q - turn * round((q - mid) / turn)
+        return q - self.per_turn * round((q - mid) / self.per_turn)
 
     def rad_to_ticks(self, q: float) -> int:
-        """Angle [rad] -> raw ticks in [0, ticks_per_turn), rounded; refuses out-of-range angles."""
+        """Angle [rad] -> raw ticks in [0, max_ticks], rounded; refuses out-of-range angles."""
         if not math.isfinite(q):
             raise LimitError(f"angle must be finite, got {q!r}")
         half_tick = 0.5 * self.rad_per_tick
@@ -69,12 +86,68 @@ class JointCalibration:
             raise LimitError(f"angle {q:.5f} rad is outside the limits [{self.lower:.5f}, {self.upper:.5f}] rad")
         raw = self.zero_ticks + self.direction * q / self.rad_per_tick
         ticks = int(np.rint(raw))
-        if not 0 <= ticks < self.ticks_per_turn:
+        if not 0 <= ticks <= self.max_ticks:
             raise LimitError(
-                f"angle {q:.5f} rad maps to raw position {ticks}, outside 0..{self.ticks_per_turn - 1}: "
+                f"angle {q:.5f} rad maps to raw position {ticks}, outside 0..{self.max_ticks}: "
                 "recalibrate (the joint's range crosses the encoder wrap)"
             )
         return ticks
+
+    def check_no_wrap(self) -> None:
+        """ConfigError if a limit maps outside the raw positions 0..max_ticks (the range crosses the wrap)."""
+        for q in (self.lower, self.upper):
+            raw = self.zero_ticks + self.direction * q / self.rad_per_tick
+            if not -0.5 <= raw < self.max_ticks + 0.5:
+                raise ConfigError(
+                    f"limit {q:.6g} maps to raw position {raw:.0f} with zero_ticks = "
+                    f"{self.zero_ticks}, direction = {self.direction}: outside 0..{self.max_ticks} (the range "
+                    "crosses the encoder wrap); recalibrate or narrow the limits"
+                )
+
+
+@dataclass(frozen=True)
+class SlideCalibration(JointCalibration):
+    """Calibration of a servo driving a slide joint: the "angle" is a displacement [m].
+
+    ``q = direction * (ticks - zero_ticks) * metres_per_turn / ticks_per_turn``;
+    lower/upper [m]; the one-turn wrap is one ``metres_per_turn`` of travel.
+    """
+
+    metres_per_turn: float = 0.0
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        if not (math.isfinite(self.metres_per_turn) and self.metres_per_turn > 0):
+            raise ConfigError(f"metres_per_turn must be a positive length [m], got {self.metres_per_turn!r}")
+
+    @property
+    def per_turn(self) -> float:
+        """Slide travel per servo turn [m]."""
+        return self.metres_per_turn
+
+
+def for_servo(model: str, zero_ticks: int, direction: int, lower: float, upper: float,
+              metres_per_turn: float | None = None) -> JointCalibration:
+    """The calibration of a joint driven by servo ``model`` (a key of the drivers' table): its
+    resolution and raw range from the table; a slide's record where ``metres_per_turn`` [m] is given."""
+    m = servo_model(model)
+    positions = m.positions if m.span_deg < 360.0 else None  # None: the whole turn
+    if metres_per_turn is not None:
+        return SlideCalibration(int(zero_ticks), int(direction), float(lower), float(upper), m.ticks_per_turn,
+                                positions, float(metres_per_turn))
+    return JointCalibration(int(zero_ticks), int(direction), float(lower), float(upper), m.ticks_per_turn, positions)
+
+
+def around_zero(model: str, zero_ticks: int, direction: int, metres_per_turn: float | None = None) -> JointCalibration:
+    """A provisional calibration (while calibrating) that reads any raw position as the travel from
+    ``zero_ticks``, the one-turn wrap resolved towards q = 0 (half a turn either side)."""
+    half = 0.5 * (2.0 * math.pi if metres_per_turn is None else metres_per_turn)
+    return for_servo(model, zero_ticks, direction, -half, half, metres_per_turn)
+
+
+def in_one_turn(model: str, ticks: int) -> int:
+    """A raw position [ticks] as its place within one encoder turn of servo ``model``."""
+    return int(int(ticks) % servo_model(model).ticks_per_turn)
 
 
 # ------------------------------------------------------------ whole-arm helpers

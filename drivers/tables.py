@@ -1,7 +1,13 @@
-"""Register tables of the servo models the serial drivers speak to.
+"""The servo models armctl knows: one table of their facts, for the drivers and the controller.
 
 Data beside the vendor modules, written from the vendors' manuals (ROBOTIS
-e-Manual X-series control table; Feetech STS/SMS and SCS memory tables).
+e-Manual X-series control table; Feetech STS/SMS and SCS memory tables) and
+datasheets: model number, resolution and angle span, register map, raw units,
+speed and torque figures and position stiffness. This is the one place above
+the simulation that holds them: the controller asks :func:`servo_model`.
+(``sim/tables.py`` and ``sim/firmware.py`` keep their own copy on purpose, as
+the independent oracle the drivers are tested against; tests/test_servo_facts.py
+checks both against the manuals.)
 Registers are named by the :class:`Reg` enum, never by free strings. Each
 servo model carries its encodings (two's complement on Dynamixel,
 sign-magnitude with a per-register sign bit on Feetech), its byte order and
@@ -86,8 +92,13 @@ class Register:
 
 @dataclass(frozen=True)
 class ServoModel:
-    """A servo model's control table and raw units.
+    """A servo model's facts: control table, raw units, datasheet figures.
 
+    positions: raw positions the encoder reports (4096; 1024 on the SCS
+    potentiometer) over span_deg [deg] (a whole turn; 300 on the SCS);
+    protocol: the wire protocol it speaks ("2.0", "sts", "scs");
+    stall_torque [N·m] and no_load_speed [rad/s] at the nominal voltage;
+    stiffness: position stiffness at the factory PID gains [N·m/rad].
     velocity_unit: [rad/s] per raw Present Velocity unit; load_unit: fraction of
     the maximum torque per raw unit of ``load_reg``; voltage_unit: [V] per raw;
     profile_velocity_unit [rad/s] and profile_acceleration_unit [rad/s^2] per raw
@@ -98,7 +109,12 @@ class ServoModel:
     key: str
     vendor: Literal["dynamixel", "feetech"]
     model_number: int
-    ticks_per_turn: float  # [steps/turn]: 4096, or 1228.8 for servos with 1024 steps over 300 deg
+    protocol: str
+    positions: int
+    span_deg: float
+    stall_torque: float
+    no_load_speed: float
+    stiffness: float
     registers: Mapping[Reg, Register]
     big_endian: bool
     velocity_unit: float
@@ -109,6 +125,12 @@ class ServoModel:
     profile_acceleration_unit: float
     error_bits: Mapping[int, str]
     position_mode: int  # value of Operating Mode for (single-turn) position control
+
+    @property
+    def ticks_per_turn(self) -> float:
+        """Encoder resolution [ticks/turn]: 4096, or 1228.8 for 1024 steps over 300 deg."""
+        tpt = self.positions * 360.0 / self.span_deg
+        return int(tpt) if float(tpt).is_integer() else tpt
 
     def reg(self, name: Reg) -> Register:
         try:
@@ -224,12 +246,18 @@ _DXL_VELOCITY = 0.229 * RPM  # Present/Profile Velocity unit [rad/s]
 _DXL_ACCELERATION = 214.577 * 2.0 * math.pi / 3600.0  # Profile Acceleration unit [rad/s^2]
 
 
-def _dynamixel(key: str, number: int, load_reg: Reg, load_unit: float) -> ServoModel:
+def _dynamixel(key: str, number: int, load_reg: Reg, load_unit: float, figures: tuple[float, float, float]) -> ServoModel:
+    stall, speed, stiffness = figures
     return ServoModel(
         key=key,
         vendor="dynamixel",
         model_number=number,
-        ticks_per_turn=4096,
+        protocol="2.0",
+        positions=4096,
+        span_deg=360.0,
+        stall_torque=stall,
+        no_load_speed=speed,
+        stiffness=stiffness,
         registers=_x_series(load_reg),
         big_endian=False,
         velocity_unit=_DXL_VELOCITY,
@@ -243,14 +271,22 @@ def _dynamixel(key: str, number: int, load_reg: Reg, load_unit: float) -> ServoM
     )
 
 
+KGCM = 9.80665e-2  # [N·m] per kg·cm
+
+# Figures per model: (stall torque [N·m], no-load speed [rad/s], stiffness [N·m/rad]) at the nominal
+# voltage (datasheets). Stiffness: position stiffness at the factory PID gains: P-only servos hold a
+# load tau short of the goal by tau / stiffness, which the control loop feeds forward. Figures from
+# the vendors' gain scaling (Dynamixel KPP = P/128 per tick at 885 = full PWM; Feetech STS duty =
+# P * error_ticks / 4000) times the stall torque: STS3215 P=32, SCS0009 P=15, XL330 P=400, XL430
+# P=640, XM430 P=800.
 # Present Load (XL430) is 0.1 % of the maximum torque; Present Current is in
 # model-specific mA units, divided here by the stall current to give a fraction.
 DYNAMIXEL_MODELS: Mapping[str, ServoModel] = MappingProxyType(
     {
-        "xl330-m288": _dynamixel("xl330-m288", 1200, Reg.PRESENT_CURRENT, 1.0e-3 / 1.47),
-        "xl330-m077": _dynamixel("xl330-m077", 1190, Reg.PRESENT_CURRENT, 1.0e-3 / 1.47),
-        "xl430-w250": _dynamixel("xl430-w250", 1060, Reg.PRESENT_LOAD, 1.0e-3),
-        "xm430-w350": _dynamixel("xm430-w350", 1020, Reg.PRESENT_CURRENT, 2.69e-3 / 2.3),
+        "xl330-m288": _dynamixel("xl330-m288", 1200, Reg.PRESENT_CURRENT, 1.0e-3 / 1.47, (0.52, 103.0 * RPM, 1.20)),  # 5 V
+        "xl330-m077": _dynamixel("xl330-m077", 1190, Reg.PRESENT_CURRENT, 1.0e-3 / 1.47, (0.228, 383.0 * RPM, 0.52)),  # 5 V
+        "xl430-w250": _dynamixel("xl430-w250", 1060, Reg.PRESENT_LOAD, 1.0e-3, (1.4, 57.0 * RPM, 5.16)),  # 11.1 V
+        "xm430-w350": _dynamixel("xm430-w350", 1020, Reg.PRESENT_CURRENT, 2.69e-3 / 2.3, (4.1, 46.0 * RPM, 18.9)),  # 12 V
     }
 )
 
@@ -328,19 +364,23 @@ FEETECH_ERROR_BITS = MappingProxyType(
 )
 
 
-# SCS series (SCS0009): 1024 steps over 300 deg, so 1228.8 steps would make a whole turn (Feetech SCS0009
-# datasheet "0-300 deg, 1024 steps"; ../shared/SERVOS.md); STS: 4096 steps per turn (12-bit magnetic encoder).
-SCS_TICKS_PER_TURN = 1024 * 360.0 / 300.0
-
-
-def _feetech(key: str, number: int, scs: bool) -> ServoModel:
-    ticks = SCS_TICKS_PER_TURN if scs else 4096
-    step = 2.0 * math.pi / ticks
+def _feetech(key: str, number: int, scs: bool, figures: tuple[float, float, float]) -> ServoModel:
+    # SCS series (SCS0009): a potentiometer, 1024 steps over 300 deg (Feetech SCS0009 datasheet
+    # "0-300 deg, 1024 steps"), so 1228.8 steps would make a whole turn; STS: 4096 steps per turn
+    # (12-bit magnetic encoder).
+    positions, span_deg = (1024, 300.0) if scs else (4096, 360.0)
+    step = math.radians(span_deg) / positions
+    stall, speed, stiffness = figures
     return ServoModel(
         key=key,
         vendor="feetech",
         model_number=number,
-        ticks_per_turn=ticks,
+        protocol="scs" if scs else "sts",
+        positions=positions,
+        span_deg=span_deg,
+        stall_torque=stall,
+        no_load_speed=speed,
+        stiffness=stiffness,
         registers=_scs_series() if scs else _sts_series(),
         big_endian=scs,
         velocity_unit=step,  # Present/Goal Speed in steps/s
@@ -356,9 +396,9 @@ def _feetech(key: str, number: int, scs: bool) -> ServoModel:
 
 FEETECH_MODELS: Mapping[str, ServoModel] = MappingProxyType(
     {
-        "sts3215": _feetech("sts3215", 777, False),
-        "sts3250": _feetech("sts3250", 2825, False),
-        "scs0009": _feetech("scs0009", 1284, True),
+        "sts3215": _feetech("sts3215", 777, False, (2.94, 45.0 * RPM, 15.3)),  # 12 V (C018): 30 kg·cm
+        "sts3250": _feetech("sts3250", 2825, False, (50.0 * KGCM, math.radians(60.0) / 0.133, 25.6)),  # 12 V
+        "scs0009": _feetech("scs0009", 1284, True, (2.3 * KGCM, math.radians(60.0) / 0.1, 0.16)),  # 6 V
     }
 )
 

@@ -1,5 +1,11 @@
 """Servo firmware as it behaves, in SI units: profile, PID, motor, protections.
 
+``MOTORS`` (datasheet figures: torque, speed, resolution, gains) is the
+simulation's own copy on purpose, apart from the drivers' table
+(``drivers/tables.py``): the stand-in hardware is the independent oracle the
+drivers are tested against, so it shares no fact with them;
+tests/test_servo_facts.py checks both against the vendors' manuals.
+
 Everything here is numpy over a bank of servos (one entry per joint) so the
 world can evaluate all joints of an arm in a handful of vector operations per
 physics step. Nothing here imports MuJoCo: the physics hands in the joint

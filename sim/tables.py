@@ -5,7 +5,15 @@ or RAM), access (read-only or read-write), factory default and encoding.
 Figures come from the vendors' tables: the ROBOTIS e-Manual for the X series
 (XL330-M288, XL330-M077, XL430-W250, XM430-W350; Protocol 2.0, little-endian) and
 Feetech's memory tables for the STS series (STS3215, STS3250; little-endian)
-and the SCS series (SCS0009; big-endian, 1024 steps, no homing offset).
+and the SCS series (SCS0009; big-endian, 1024 steps over 300°, no homing offset).
+
+This is a copy on purpose. The drivers hold their own table of the same
+servos (``drivers/tables.py``, the one the controller uses); the simulation
+keeps these tables apart, written from the manuals on their own, as the
+independent oracle the drivers are tested against: a fact both shared could
+be wrong in both and no bus test would see it. tests/test_servo_facts.py
+checks both copies against figures typed from the vendors' manuals (model
+numbers, resolution, span, register addresses).
 
 Registers are named by the ``Reg`` enum, never by free strings. Where two
 vendors have the same idea under different names the enum uses one name and

@@ -13,11 +13,9 @@ import pytest
 from armctl import models
 from armctl.controller import config
 from armctl.controller.config import (
-    SERVO_MODELS,
     Calibration,
     JointOverride,
     Settings,
-    SlideCalibration,
     load_arm,
     load_user_config,
     user_config_path,
@@ -25,8 +23,9 @@ from armctl.controller.config import (
     write_user_config,
 )
 from armctl.drivers.base import ExitPolicy
-from armctl.drivers.calibration import JointCalibration
+from armctl.drivers.calibration import JointCalibration, SlideCalibration
 from armctl.drivers.errors import ConfigError
+from armctl.drivers.tables import servo_model
 
 SO101_XML = models.arm_dir("so101") / "so101.xml"
 GANTRY_XML = models.arm_dir("gantry") / "gantry.xml"
@@ -94,7 +93,7 @@ def test_every_shipped_arm_loads_with_consistent_servo_specs(arm):
     assert [s.joint for s in specs] == list(a.joint_names)
     assert len({s.id for s in specs}) == len(specs)
     for s, j in zip(specs, a.joints):
-        model = SERVO_MODELS[s.model]
+        model = servo_model(s.model)
         assert model.vendor == a.vendor
         jid = m.joint(s.joint).id
         assert int(m.jnt_type[jid]) in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
@@ -146,18 +145,6 @@ def test_gantry_slide_joint_maps_ticks_to_metres():
     assert lift.max_velocity == pytest.approx(0.8 * 45 / 60 * 0.15)  # [m/s]
 
 
-def test_servo_model_table():
-    numbers = {k: v.model_number for k, v in SERVO_MODELS.items()}
-    assert numbers == {
-        "sts3215": 777, "sts3250": 2825, "scs0009": 1284, "xl330-m288": 1200,
-        "xl330-m077": 1190, "xl430-w250": 1060, "xm430-w350": 1020,
-    }
-    assert SERVO_MODELS["sts3215"].stall_torque == 2.94
-    assert SERVO_MODELS["xl430-w250"].stall_torque == 1.4
-    assert SERVO_MODELS["xl330-m288"].stall_torque == 0.52
-    assert SERVO_MODELS["xl430-w250"].no_load_speed == pytest.approx(57 * 2 * math.pi / 60)
-
-
 def test_load_by_path_and_by_folder(tmp_path):
     p = write(tmp_path, arm_toml())
     assert load_arm(p).name == "test"
@@ -184,7 +171,7 @@ def test_missing_arm_file(tmp_path):
 # ------------------------------------------------------------------ validation
 def test_unknown_servo_model(tmp_path):
     p = write(tmp_path, arm_toml(joints=one_joint(servo="sts9999")))
-    raises(p, str(p), "[[joint]] 'shoulder_pan'", "'servo'", "'sts9999'", "known: sts3215")
+    raises(p, str(p), "[[joint]] 'shoulder_pan'", "'servo'", "'sts9999'", "known: scs0009, sts3215")
 
 
 def test_servo_of_the_other_vendor(tmp_path):

@@ -28,7 +28,8 @@ import pytest
 
 from clihelp import TipFK, popen_armctl, run_armctl
 from armctl.controller import connect
-from armctl.controller.config import RATE_HZ_DEFAULT, SERVO_MODELS, load_arm
+from armctl.controller.config import RATE_HZ_DEFAULT, load_arm
+from armctl.drivers.tables import servo_model
 from armctl.controller.loop import STALL_STEPS
 from simbus import BusHandle, start_bus
 
@@ -59,7 +60,7 @@ def assert_no_goal_jumps(bus: BusHandle, arm: str) -> int:
     tens of degrees away fails both. Returns how many goals were checked."""
     config = load_arm(arm)
     vmax = config.max_velocity
-    tick = [2 * math.pi / SERVO_MODELS[j.servo].ticks_per_turn for j in config.joints]  # a goal is whole ticks
+    tick = [2 * math.pi / servo_model(j.servo).ticks_per_turn for j in config.joints]  # a goal is whole ticks
     period = 1.0 / RATE_HZ_DEFAULT
     goals = bus.goals()
     checked = 0

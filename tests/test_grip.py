@@ -214,10 +214,10 @@ def test_a_plain_closing_goal_on_the_peg_latches_overload(arm: str, tmp_path: Pa
 
 
 def load_stall(arm: str) -> float:
-    from armctl.controller.config import SERVO_MODELS
+    from armctl.drivers.tables import servo_model
 
     cfg = load_arm(arm)
-    return SERVO_MODELS[cfg.joint(cfg.gripper.joint).servo].stall_torque
+    return servo_model(cfg.joint(cfg.gripper.joint).servo).stall_torque
 
 
 # ------------------------------------------------------------------ bad input
