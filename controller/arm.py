@@ -24,8 +24,9 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from armctl.controller import checks, ik, loop, trajectory
-from armctl.controller.config import ArmConfig, UserConfig, load_arm, load_user_config
+from armctl.controller.config import ArmConfig, load_arm
 from armctl.controller.kinematics import Chain
+from armctl.controller.userconfig import UserConfig, load_user_config
 from armctl.drivers.base import ExitPolicy, ServoBus
 from armctl.drivers.calibration import SlideCalibration
 from armctl.drivers.errors import ArmError, ConfigError, LimitError, ModelError

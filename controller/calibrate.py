@@ -27,7 +27,8 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from armctl.controller.config import ArmConfig, Calibration, JointOverride
+from armctl.controller.config import ArmConfig
+from armctl.controller.userconfig import Calibration, JointOverride
 from armctl.drivers.calibration import around_zero, in_one_turn
 from armctl.drivers.errors import ArmError, ConfigError
 

@@ -163,7 +163,7 @@ def _check_speed(speed: float) -> None:
 def _rate(args: argparse.Namespace, arm: "Arm") -> float:
     """The control rate [Hz]: --rate, else [settings] rate_hz, else the default; checked before the bus
     opens (torque on already writes goals)."""
-    from armctl.controller.config import RATE_HZ_DEFAULT, RATE_RANGE_HZ
+    from armctl.controller.userconfig import RATE_HZ_DEFAULT, RATE_RANGE_HZ
 
     if args.rate is None:
         return arm.user.settings.rate_hz or RATE_HZ_DEFAULT
@@ -581,7 +581,8 @@ def _ask(out: _Out) -> Callable[[str], None]:
 def cmd_calibrate(args: argparse.Namespace, out: _Out) -> int:
     from armctl.controller import calibrate
     from armctl.controller.arm import Arm
-    from armctl.controller.config import Calibration, UserConfig, load_arm, load_user_config, write_calibration
+    from armctl.controller.config import load_arm
+    from armctl.controller.userconfig import Calibration, UserConfig, load_user_config, write_calibration
     from armctl.drivers.base import ExitPolicy
 
     config = load_arm(args.arm)
@@ -773,7 +774,7 @@ def _add_target(p: argparse.ArgumentParser, *, optional: bool = False) -> None:
 
 
 def _add_rate(p: argparse.ArgumentParser) -> None:
-    from armctl.controller.config import RATE_HZ_DEFAULT, RATE_RANGE_HZ
+    from armctl.controller.userconfig import RATE_HZ_DEFAULT, RATE_RANGE_HZ
 
     p.add_argument("--rate", type=float, default=None,
                    help=f"control rate [Hz], {RATE_RANGE_HZ[0]:g}..{RATE_RANGE_HZ[1]:g} (default {RATE_HZ_DEFAULT:g}, "

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
-from armctl.controller.config import POSE_NAME, POSE_NAME_RULE, write_poses
+from armctl.controller.userconfig import POSE_NAME, POSE_NAME_RULE, write_poses
 from armctl.drivers.errors import ConfigError, LimitError
 
 if TYPE_CHECKING:

@@ -46,7 +46,7 @@ from numpy.typing import ArrayLike
 
 from armctl.controller import follow, poses
 from armctl.controller.arm import Arm, Target
-from armctl.controller.config import RATE_HZ_DEFAULT, RATE_RANGE_HZ
+from armctl.controller.userconfig import RATE_HZ_DEFAULT, RATE_RANGE_HZ
 from armctl.drivers.base import ExitPolicy, ServoBus
 from armctl.drivers.errors import ArmError, ConfigError, NotConnectedError
 
@@ -356,7 +356,7 @@ def connect(
 
 
 def _reread_poses(arm: Arm) -> Mapping[str, Mapping[str, float]]:
-    from armctl.controller.config import load_user_config
+    from armctl.controller.userconfig import load_user_config
 
     return load_user_config(arm.config.name, arm.user.path, missing_ok=True).poses
 

@@ -7,7 +7,6 @@ A file that cannot be read, is binary, is not UTF-8 or is not TOML is one error 
 from __future__ import annotations
 
 import re
-from pathlib import Path
 
 import pytest
 

@@ -17,7 +17,8 @@ import pytest
 
 from clihelp import run_armctl
 from armctl.controller import calibrate
-from armctl.controller.config import load_arm, load_user_config, write_calibration
+from armctl.controller.config import load_arm
+from armctl.controller.userconfig import load_user_config, write_calibration
 
 
 def one_line(text: str) -> str:

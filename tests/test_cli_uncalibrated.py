@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 
 from clihelp import run_armctl
-from armctl.controller.config import load_arm, load_user_config
+from armctl.controller.config import load_arm
+from armctl.controller.userconfig import load_user_config
 from simbus import start_bus
 
 
@@ -164,7 +165,7 @@ def test_uncalibrated_slide_is_named_in_mm(tmp_path: Path) -> None:
     """The uncalibrated message for a slide reading off its range gives mm (no bus: the gantry's
     random factory zeros stay within the driver's 50 mm margin, so this is checked on the Arm)."""
     from armctl.controller.arm import Arm
-    from armctl.controller.config import Calibration, Settings, UserConfig
+    from armctl.controller.userconfig import Calibration, Settings, UserConfig
 
     arm = Arm(load_arm("gantry"), UserConfig(Calibration(), Settings(), tmp_path / "none.toml"))
     q = arm.config.keyframe(arm.config.home).copy()

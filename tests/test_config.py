@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 
 from armctl import models
-from armctl.controller import config
-from armctl.controller.config import (
+from armctl.controller import config, userconfig
+from armctl.controller.config import load_arm
+from armctl.controller.userconfig import (
     Calibration,
     JointOverride,
     Settings,
-    load_arm,
     load_user_config,
     user_config_path,
     write_calibration,
@@ -489,9 +489,10 @@ def test_joint_names_needing_quotes_round_trip(tmp_path):
     assert user.calibration["joint 1.a"].zero_ticks == 5 and user.settings.speed == 0.5
 
 
-def test_config_module_keeps_lerobot_out():
-    source = Path(config.__file__).read_text()
-    assert "lerobot" not in source.lower().replace("from_lerobot", "")
+def test_config_modules_keep_lerobot_out():
+    for module in (config, userconfig):
+        source = Path(module.__file__).read_text()
+        assert "lerobot" not in source.lower().replace("from_lerobot", "")
 
 
 def test_a_named_user_file_must_exist(tmp_path, monkeypatch):

@@ -22,7 +22,8 @@ import numpy as np
 import pytest
 
 from armctl.controller.arm import Arm, Target
-from armctl.controller.config import load_arm, write_user_config
+from armctl.controller.config import load_arm
+from armctl.controller.userconfig import write_user_config
 from armctl.controller.loop import run as run_loop
 from armctl.drivers.base import ExitPolicy, JointState, RetryPolicy, Sample, ServoBus
 from armctl.drivers.errors import CommError, ServoFault

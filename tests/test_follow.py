@@ -28,7 +28,8 @@ import pytest
 
 from clihelp import TipFK, popen_armctl, run_armctl
 from armctl.controller import connect
-from armctl.controller.config import RATE_HZ_DEFAULT, load_arm
+from armctl.controller.config import load_arm
+from armctl.controller.userconfig import RATE_HZ_DEFAULT
 from armctl.drivers.tables import servo_model
 from armctl.controller.loop import STALL_STEPS
 from simbus import BusHandle, start_bus

@@ -28,7 +28,8 @@ from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
 from armctl.controller.arm import Arm, RefusedError, Target, UnreachableError
-from armctl.controller.config import Settings, load_arm, write_user_config
+from armctl.controller.config import load_arm
+from armctl.controller.userconfig import Settings, write_user_config
 from armctl.controller.loop import run as run_loop
 from armctl.drivers.base import ExitPolicy, RetryPolicy
 from armctl.drivers.errors import ArmError, CommError, LimitError

@@ -21,7 +21,8 @@ import numpy as np
 import pytest
 
 from clihelp import TipFK, run_armctl
-from armctl.controller.config import load_arm, load_user_config, write_calibration, Calibration
+from armctl.controller.config import load_arm
+from armctl.controller.userconfig import Calibration, load_user_config, write_calibration
 from armctl.controller.kinematics import Chain
 from simbus import start_bus
 
