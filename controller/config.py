@@ -201,11 +201,6 @@ class ArmConfig:
             specs.append(ServoSpec(joint=j.name, id=j.id, model=j.servo, calibration=jc))
         return specs
 
-    def limits(self, calibration: Calibration | Mapping[str, Any] | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """(lower, upper) per joint after calibration, shapes (n,) [rad or m]."""
-        specs = self.servo_specs(calibration)
-        return (np.array([s.calibration.lower for s in specs]), np.array([s.calibration.upper for s in specs]))
-
     def keyframe(self, name: str) -> np.ndarray:
         """The servo joints' values in an MJCF keyframe (e.g. ``home``, ``rest``), shape (n,)."""
         m = _load_mjcf(self.mjcf, self.path)

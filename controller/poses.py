@@ -3,7 +3,7 @@
 
 A saved pose is every servo joint's value (the gripper included), bus order, [rad] ([m] on a
 slide), read from the arm and kept in the user's file beside the calibration as a
-``[poses.NAME]`` table (``controller.config``; one writer for that file). Its name is a simple
+``[poses.NAME]`` table (``controller.userconfig``; one writer for that file). Its name is a simple
 identifier that is none of the model's keyframes (``home``, ``rest``, ...), so ``armctl go NAME``
 means one thing: a saved pose, else a keyframe.
 

@@ -11,8 +11,8 @@ refused, never wrapped silently. :func:`for_servo` builds the record of a
 servo model from the drivers' table, so nothing above the drivers needs its
 resolution.
 
-Also here: whole-arm (vectorised) conversions and the import of LeRobot
-calibration files (``from_lerobot``; its docstring states the mapping).
+Also here: the import of LeRobot calibration files (``from_lerobot``; its
+docstring states the mapping).
 """
 
 from __future__ import annotations
@@ -25,7 +25,6 @@ from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from numpy.typing import ArrayLike
 
 from armctl.drivers.errors import ConfigError, LimitError
 from armctl.drivers.tables import servo_model
@@ -148,23 +147,6 @@ def around_zero(model: str, zero_ticks: int, direction: int, metres_per_turn: fl
 def in_one_turn(model: str, ticks: int) -> int:
     """A raw position [ticks] as its place within one encoder turn of servo ``model``."""
     return int(int(ticks) % servo_model(model).ticks_per_turn)
-
-
-# ------------------------------------------------------------ whole-arm helpers
-def ticks_to_rad_array(calibrations: Sequence[JointCalibration], ticks: ArrayLike) -> np.ndarray:
-    """Raw ticks of every joint -> angles, shape (n,) [rad] (same rules as ``ticks_to_rad``)."""
-    t = np.asarray(ticks)
-    if t.shape != (len(calibrations),):
-        raise ValueError(f"ticks: expected shape ({len(calibrations)},), got {t.shape}")
-    return np.array([c.ticks_to_rad(int(v)) for c, v in zip(calibrations, t)], dtype=float)
-
-
-def rad_to_ticks_array(calibrations: Sequence[JointCalibration], q: ArrayLike) -> np.ndarray:
-    """Angles of every joint, shape (n,) [rad] -> raw ticks (int64), refusing any out-of-range angle."""
-    a = np.asarray(q, dtype=float)
-    if a.shape != (len(calibrations),):
-        raise ValueError(f"q: expected shape ({len(calibrations)},), got {a.shape}")
-    return np.array([c.rad_to_ticks(float(v)) for c, v in zip(calibrations, a)], dtype=np.int64)
 
 
 # ------------------------------------------------------------ LeRobot import

@@ -17,9 +17,7 @@ from hypothesis import strategies as st
 from armctl.drivers.calibration import (
     JointCalibration,
     from_lerobot,
-    rad_to_ticks_array,
     read_lerobot,
-    ticks_to_rad_array,
 )
 from armctl.drivers.errors import ConfigError, LimitError
 from armctl.drivers.tables import (
@@ -76,7 +74,7 @@ def test_round_trip_seeded_rng_across_many_joints() -> None:
         for z, d in zip(rng.integers(900, 3200, size=50), rng.choice([1, -1], size=50))
     ]
     q = rng.uniform(-1.2, 1.3, size=50)
-    back = ticks_to_rad_array(cals, rad_to_ticks_array(cals, q))
+    back = np.array([c.ticks_to_rad(c.rad_to_ticks(v)) for c, v in zip(cals, q)])
     assert np.max(np.abs(back - q)) <= 0.5 * TICK + 1e-12
 
 
@@ -108,12 +106,6 @@ def test_wrap_is_resolved_towards_the_calibrated_range() -> None:
     # a joint range that crosses the encoder's 4095 -> 0 wrap reads continuously
     assert cal.ticks_to_rad(10) == pytest.approx((4096 + 10 - 4000) * TICK)
     assert cal.ticks_to_rad(3990) == pytest.approx(-10 * TICK)
-
-
-def test_array_shapes_are_checked() -> None:
-    cals = [JointCalibration(2048, 1, -1, 1)] * 3
-    with pytest.raises(ValueError, match=r"expected shape \(3,\)"):
-        rad_to_ticks_array(cals, [0.0, 0.1])
 
 
 # ------------------------------------------------------------------ register encodings

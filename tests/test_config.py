@@ -106,7 +106,7 @@ def test_every_shipped_arm_loads_with_consistent_servo_specs(arm):
         per_turn = 2 * math.pi if j.metres_per_turn is None else j.metres_per_turn
         assert j.max_velocity == pytest.approx(0.8 * model.no_load_speed * per_turn / (2 * math.pi))
         assert j.max_acceleration == pytest.approx(j.max_velocity / 0.2)
-    lower, upper = a.limits()
+    lower, upper = (np.array([getattr(s.calibration, k) for s in specs]) for k in ("lower", "upper"))
     for key in (a.home, a.rest):
         q = a.keyframe(key)
         assert np.all(q >= lower) and np.all(q <= upper)
@@ -378,8 +378,6 @@ def test_user_calibration_overrides_zero_direction_and_limits(tmp_path):
     assert (grip.zero_ticks, grip.direction, grip.lower, grip.upper) == (1500, 1, -0.174533, 1.74533)
     lift = specs["shoulder_lift"].calibration
     assert (lift.zero_ticks, lift.direction) == (2048, 1)
-    lower, upper = arm.limits(user.calibration)
-    assert (lower[0], upper[0]) == (-1.0, 1.2)
 
 
 def test_user_config_lookup_order(tmp_path, monkeypatch):
