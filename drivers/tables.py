@@ -8,6 +8,7 @@ the simulation that holds them: the controller asks :func:`servo_model`.
 (``sim/tables.py`` and ``sim/firmware.py`` keep their own copy on purpose, as
 the independent oracle the drivers are tested against; tests/test_servo_facts.py
 checks both against the manuals.)
+
 Registers are named by the :class:`Reg` enum, never by free strings. Each
 servo model carries its encodings (two's complement on Dynamixel,
 sign-magnitude with a per-register sign bit on Feetech), its byte order and
