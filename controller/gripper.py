@@ -30,9 +30,10 @@ from typing import TYPE_CHECKING, Literal
 import mujoco
 import numpy as np
 
-from armctl.controller.config import SERVO_MODELS, SERVO_STIFFNESS, ArmConfig, GripperConfig
+from armctl.controller.config import ArmConfig, GripperConfig
 from armctl.drivers.base import ServoBus
 from armctl.drivers.errors import ConfigError
+from armctl.drivers.tables import servo_model
 
 Action = Literal["open", "close", "width"]
 
@@ -194,7 +195,7 @@ class GripResult:
 
 def grip_fraction(config: ArmConfig, geometry: JawGeometry, force: float | None) -> float:
     """The grip torque as a fraction of the gripper servo's stall torque, for ``force`` [N] (None: the default)."""
-    stall = SERVO_MODELS[config.joint(geometry.joint).servo].stall_torque
+    stall = servo_model(config.joint(geometry.joint).servo).stall_torque
     if force is None:
         return DEFAULT_GRIP_FRACTION
     most = MAX_GRIP_FRACTION * stall / geometry.lever
@@ -208,7 +209,8 @@ def press_angle(config: ArmConfig, geometry: JawGeometry, fraction: float) -> fl
     """How far [rad] the gripper's goal is held beyond the jaw to grip with ``fraction`` of its servo's stall
     torque (the servo's position loop: torque = stiffness x error)."""
     servo = config.joint(geometry.joint).servo
-    return fraction * SERVO_MODELS[servo].stall_torque / SERVO_STIFFNESS[servo]
+    model = servo_model(servo)
+    return fraction * model.stall_torque / model.stiffness
 
 
 def grip(bus: ServoBus, config: ArmConfig, geometry: JawGeometry, action: Action, *, width: float | None = None,
@@ -228,7 +230,7 @@ def grip(bus: ServoBus, config: ArmConfig, geometry: JawGeometry, action: Action
     else:
         assert width is not None
         target = float(np.clip(geometry.angle(width), lo, hi))
-    stall = SERVO_MODELS[config.joint(geometry.joint).servo].stall_torque
+    stall = servo_model(config.joint(geometry.joint).servo).stall_torque
     press = press_angle(config, geometry, frac)  # [rad] the goal held beyond the jaw for the grip torque
 
     bus.torque(True)

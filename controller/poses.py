@@ -3,7 +3,7 @@
 
 A saved pose is every servo joint's value (the gripper included), bus order, [rad] ([m] on a
 slide), read from the arm and kept in the user's file beside the calibration as a
-``[poses.NAME]`` table (``controller.config``; one writer for that file). Its name is a simple
+``[poses.NAME]`` table (``controller.userconfig``; one writer for that file). Its name is a simple
 identifier that is none of the model's keyframes (``home``, ``rest``, ...), so ``armctl go NAME``
 means one thing: a saved pose, else a keyframe.
 
@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
-from armctl.controller.config import POSE_NAME, POSE_NAME_RULE, write_poses
+from armctl.controller.userconfig import POSE_NAME, POSE_NAME_RULE, write_poses
 from armctl.drivers.errors import ConfigError, LimitError
 
 if TYPE_CHECKING:

@@ -27,7 +27,6 @@ import os
 import signal
 import sys
 import threading
-import tomllib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from armctl.models import scene_path
+from armctl.models import armtoml, scene_path
 from armctl.sim.control import ControlServer, GoalLog
 from armctl.sim.faults import KEYS, FaultEngine, FaultKind, FaultSpec
 from armctl.sim.hand import HandCommands
@@ -53,7 +52,7 @@ class JointEntry:
     name: str
     id: int
     servo: str
-    zero_ticks: float
+    zero_ticks: int
     direction: int
     travel_per_turn: float = 2.0 * math.pi  # [rad] per servo turn; a slide's metres_per_turn [m]
 
@@ -73,23 +72,14 @@ class ArmEntry:
 
 def load_arm(arm: str | Path) -> ArmEntry:
     """Read ``models/<arm>/arm.toml`` (an arm name, a folder or the toml path)."""
-    p = Path(arm)
-    if p.suffix == ".toml":
-        path = p
-    elif p.is_dir():
-        path = p / "arm.toml"
-    else:
-        from armctl.models import arm_dir
-
-        path = arm_dir(str(arm)) / "arm.toml"
-    with open(path, "rb") as f:
-        cfg = tomllib.load(f)
+    path = armtoml.locate(arm)
+    cfg = armtoml.read(path)
     try:
         a = cfg["arm"]
         vendor = Vendor(str(a["vendor"]).lower())
         joints = tuple(
             JointEntry(name=str(j["name"]), id=int(j["id"]), servo=str(j["servo"]).lower(),
-                       zero_ticks=float(j.get("zero_ticks", 2048)), direction=int(j.get("direction", 1)),
+                       zero_ticks=int(j.get("zero_ticks", 2048)), direction=int(j.get("direction", 1)),
                        travel_per_turn=float(j.get("metres_per_turn", 2.0 * math.pi)))
             for j in cfg["joint"]
         )

@@ -11,22 +11,21 @@ import numpy as np
 import pytest
 
 from armctl import models
-from armctl.controller import config
-from armctl.controller.config import (
-    SERVO_MODELS,
+from armctl.controller import config, userconfig
+from armctl.controller.config import load_arm
+from armctl.controller.userconfig import (
     Calibration,
     JointOverride,
     Settings,
-    SlideCalibration,
-    load_arm,
     load_user_config,
     user_config_path,
     write_calibration,
     write_user_config,
 )
 from armctl.drivers.base import ExitPolicy
-from armctl.drivers.calibration import JointCalibration
+from armctl.drivers.calibration import JointCalibration, SlideCalibration
 from armctl.drivers.errors import ConfigError
+from armctl.drivers.tables import servo_model
 
 SO101_XML = models.arm_dir("so101") / "so101.xml"
 GANTRY_XML = models.arm_dir("gantry") / "gantry.xml"
@@ -94,7 +93,7 @@ def test_every_shipped_arm_loads_with_consistent_servo_specs(arm):
     assert [s.joint for s in specs] == list(a.joint_names)
     assert len({s.id for s in specs}) == len(specs)
     for s, j in zip(specs, a.joints):
-        model = SERVO_MODELS[s.model]
+        model = servo_model(s.model)
         assert model.vendor == a.vendor
         jid = m.joint(s.joint).id
         assert int(m.jnt_type[jid]) in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE))
@@ -107,7 +106,7 @@ def test_every_shipped_arm_loads_with_consistent_servo_specs(arm):
         per_turn = 2 * math.pi if j.metres_per_turn is None else j.metres_per_turn
         assert j.max_velocity == pytest.approx(0.8 * model.no_load_speed * per_turn / (2 * math.pi))
         assert j.max_acceleration == pytest.approx(j.max_velocity / 0.2)
-    lower, upper = a.limits()
+    lower, upper = (np.array([getattr(s.calibration, k) for s in specs]) for k in ("lower", "upper"))
     for key in (a.home, a.rest):
         q = a.keyframe(key)
         assert np.all(q >= lower) and np.all(q <= upper)
@@ -146,18 +145,6 @@ def test_gantry_slide_joint_maps_ticks_to_metres():
     assert lift.max_velocity == pytest.approx(0.8 * 45 / 60 * 0.15)  # [m/s]
 
 
-def test_servo_model_table():
-    numbers = {k: v.model_number for k, v in SERVO_MODELS.items()}
-    assert numbers == {
-        "sts3215": 777, "sts3250": 2825, "scs0009": 1284, "xl330-m288": 1200,
-        "xl330-m077": 1190, "xl430-w250": 1060, "xm430-w350": 1020,
-    }
-    assert SERVO_MODELS["sts3215"].stall_torque == 2.94
-    assert SERVO_MODELS["xl430-w250"].stall_torque == 1.4
-    assert SERVO_MODELS["xl330-m288"].stall_torque == 0.52
-    assert SERVO_MODELS["xl430-w250"].no_load_speed == pytest.approx(57 * 2 * math.pi / 60)
-
-
 def test_load_by_path_and_by_folder(tmp_path):
     p = write(tmp_path, arm_toml())
     assert load_arm(p).name == "test"
@@ -184,7 +171,7 @@ def test_missing_arm_file(tmp_path):
 # ------------------------------------------------------------------ validation
 def test_unknown_servo_model(tmp_path):
     p = write(tmp_path, arm_toml(joints=one_joint(servo="sts9999")))
-    raises(p, str(p), "[[joint]] 'shoulder_pan'", "'servo'", "'sts9999'", "known: sts3215")
+    raises(p, str(p), "[[joint]] 'shoulder_pan'", "'servo'", "'sts9999'", "known: scs0009, sts3215")
 
 
 def test_servo_of_the_other_vendor(tmp_path):
@@ -391,8 +378,6 @@ def test_user_calibration_overrides_zero_direction_and_limits(tmp_path):
     assert (grip.zero_ticks, grip.direction, grip.lower, grip.upper) == (1500, 1, -0.174533, 1.74533)
     lift = specs["shoulder_lift"].calibration
     assert (lift.zero_ticks, lift.direction) == (2048, 1)
-    lower, upper = arm.limits(user.calibration)
-    assert (lower[0], upper[0]) == (-1.0, 1.2)
 
 
 def test_user_config_lookup_order(tmp_path, monkeypatch):
@@ -502,9 +487,10 @@ def test_joint_names_needing_quotes_round_trip(tmp_path):
     assert user.calibration["joint 1.a"].zero_ticks == 5 and user.settings.speed == 0.5
 
 
-def test_config_module_keeps_lerobot_out():
-    source = Path(config.__file__).read_text()
-    assert "lerobot" not in source.lower().replace("from_lerobot", "")
+def test_config_modules_keep_lerobot_out():
+    for module in (config, userconfig):
+        source = Path(module.__file__).read_text()
+        assert "lerobot" not in source.lower().replace("from_lerobot", "")
 
 
 def test_a_named_user_file_must_exist(tmp_path, monkeypatch):

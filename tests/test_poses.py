@@ -21,7 +21,8 @@ import numpy as np
 import pytest
 
 from benchmarks.armctl_cli import TipFK, run_armctl
-from armctl.controller.config import load_arm, load_user_config, write_calibration, Calibration
+from armctl.controller.config import load_arm
+from armctl.controller.userconfig import Calibration, load_user_config, write_calibration
 from armctl.controller.kinematics import Chain
 from armctl.sim.launch import start_bus
 
