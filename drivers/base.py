@@ -22,7 +22,7 @@ import enum
 import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import ClassVar, TypeVar
+from typing import ClassVar, TypedDict, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -131,6 +131,14 @@ class RetryPolicy:
     attempts: int = 6
     budget: float = 0.30  # [s] per transaction outside a move: several SDK reply timeouts (~34 ms each)
     silence: float = 0.10  # [s]: a servo silent in a move is named within ~0.1 s of its last answer
+
+
+class BusOptions(TypedDict, total=False):
+    """The keyword options of :class:`ServoBus` (``**options: Unpack[BusOptions]`` in implementations)."""
+
+    exit_policy: ExitPolicy
+    rest_pose: ArrayLike | None
+    retry: RetryPolicy
 
 
 class ServoBus(abc.ABC):
@@ -364,41 +372,15 @@ class ServoBus(abc.ABC):
 
     # --------------------------------------------------------------- retries
     def _retry(self, what: str, fn: Callable[[], T], *, servo_id: int | None = None, register: str | None = None) -> T:
-        """Run ``fn`` with bounded retries (count and monotonic time); the one retry loop.
-
-        ``fn`` raises ``CommError`` on a failed transaction. After the last
-        attempt the error is re-raised naming servo, register and attempts.
-        """
+        """Run ``fn`` with bounded retries (:func:`retrying`, the retry policy's count and budget), counted
+        in ``stats``; the drivers cut each attempt's reply timeout to ``self._deadline`` meanwhile."""
         policy = self.retry_policy
         deadline = time.monotonic() + policy.budget
         outer = self._deadline
         self._deadline = deadline if outer is None else min(outer, deadline)  # drivers cut reply timeouts to it
-        attempt = 0
         try:
-            while True:
-                attempt += 1
-                self.stats.transactions += 1
-                try:
-                    return fn()
-                except PortError:
-                    self.stats.failures += 1  # the port is gone (adapter unplugged, bus closed): no retry helps
-                    raise
-                except CommError as e:
-                    self.stats.by_kind[what] = self.stats.by_kind.get(what, 0) + 1
-                    if attempt >= policy.attempts or time.monotonic() >= deadline:
-                        self.stats.failures += 1
-                        sid = e.servo_id if e.servo_id is not None else servo_id
-                        reg = e.register or register
-                        who = f"servo {sid}" if sid is not None else "the bus"
-                        raise CommError(
-                            f"{what} failed on {who}"
-                            + (f" (register {reg})" if reg else "")
-                            + f" after {attempt} attempt{'s' if attempt > 1 else ''}: {e}",
-                            servo_id=sid,
-                            register=reg,
-                            attempts=attempt,
-                        ) from e
-                    self.stats.retries += 1
+            return retrying(policy, what, lambda _attempt: fn(), stats=self.stats, servo_id=servo_id,
+                            register=register, deadline=deadline)
         finally:
             self._deadline = outer
 
@@ -459,3 +441,48 @@ class ServoBus(abc.ABC):
 
     @abc.abstractmethod
     def _reboot(self, ids: tuple[int, ...]) -> None: ...
+
+
+def retrying(
+    policy: RetryPolicy,
+    what: str,
+    fn: Callable[[int], T],
+    *,
+    stats: BusStats | None = None,
+    servo_id: int | None = None,
+    register: str | None = None,
+    deadline: float | None = None,
+) -> T:
+    """Run ``fn(attempt)`` (attempt 1, 2, ...) until it returns, at most ``policy.attempts`` times and until
+    ``deadline`` (default: ``policy.budget`` from now) [monotonic s]; the one retry loop of the drivers.
+
+    ``fn`` raises ``CommError`` on a failed transaction; after the last attempt the error is re-raised
+    naming servo, register and attempts. A PortError (the port is gone) is never retried.
+    """
+    stats = BusStats() if stats is None else stats
+    deadline = time.monotonic() + policy.budget if deadline is None else deadline
+    attempt = 0
+    while True:
+        attempt += 1
+        stats.transactions += 1
+        try:
+            return fn(attempt)
+        except PortError:
+            stats.failures += 1  # the port is gone (adapter unplugged, bus closed): no retry helps
+            raise
+        except CommError as e:
+            stats.by_kind[what] = stats.by_kind.get(what, 0) + 1
+            if attempt >= policy.attempts or time.monotonic() >= deadline:
+                stats.failures += 1
+                sid = e.servo_id if e.servo_id is not None else servo_id
+                reg = e.register or register
+                who = f"servo {sid}" if sid is not None else "the bus"
+                raise CommError(
+                    f"{what} failed on {who}"
+                    + (f" (register {reg})" if reg else "")
+                    + f" after {attempt} attempt{'s' if attempt > 1 else ''}: {e}",
+                    servo_id=sid,
+                    register=reg,
+                    attempts=attempt,
+                ) from e
+            stats.retries += 1

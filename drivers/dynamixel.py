@@ -57,24 +57,19 @@ from __future__ import annotations
 
 import time
 from collections.abc import Mapping, Sequence
-from pathlib import Path
-from typing import Any
+from typing import Unpack
 
 import dynamixel_sdk as dxl
 import numpy as np
-from numpy.typing import ArrayLike
 
-from armctl.drivers.base import ExitPolicy, RetryPolicy, ServoSpec
+from armctl.drivers.base import ServoSpec
 from armctl.drivers.errors import ArmError, CommError, PortError
-from armctl.drivers.serialbus import Discovery, Reply, SerialServoBus
-from armctl.drivers.serialport import USB_SERIAL_SYSFS, open_port_handler
+from armctl.drivers.handshake import Discovery, ask_each, identify, ping_notes
+from armctl.drivers.packets import ALERT_BIT, DXL_PING_SLOT_MS, INST_PING, INST_REBOOT, DynamixelPackets, Reply
+from armctl.drivers.serialbus import SerialOptions, SerialServoBus
+from armctl.drivers.serialport import open_port_handler
 from armctl.drivers.tables import Reg, ServoModel, field_of
 
-INST_PING, INST_READ, INST_WRITE, INST_REBOOT, INST_STATUS = 0x01, 0x02, 0x03, 0x08, 0x55
-BROADCAST_ID = 0xFE
-ALERT_BIT = 0x80
-PING_REPLY_BYTES = 14
-PING_SLOT_MS = 3.0  # per-id slot the servos answer a broadcast ping in [ms]
 TICK_WRAP = 32768  # Realtime Tick counts milliseconds modulo this
 # How fast a servo's clock may run apart from the host's [s/s]: an assumption, generous for a crystal or a
 # trimmed RC oscillator (ROBOTIS does not state Realtime Tick's accuracy).
@@ -89,15 +84,6 @@ CURRENT_BASED_POSITION = 5  # Operating Mode(11): position control with Goal Cur
 # Half the watchdog time: the other half is margin for a packet the servo takes in late (a busy virtual bus).
 STREAM_GAP_S = 0.5e-3 * WATCHDOG_MS
 
-INSTRUCTION_ERRORS = {
-    1: "result fail (the instruction could not be processed)",
-    2: "instruction error (undefined instruction, or action without reg write)",
-    3: "CRC error",
-    4: "data range error (value outside the register's range)",
-    5: "data length error",
-    6: "data limit error (goal outside the position limits)",
-    7: "access error (read-only register, or EEPROM written with torque on)",
-}
 
 
 class DynamixelBus(SerialServoBus):
@@ -112,9 +98,8 @@ class DynamixelBus(SerialServoBus):
     """
 
     vendor = "dynamixel"
-    sdk = dxl
+    packets = DynamixelPackets
     full_status_level = 2
-    sync_packet_bytes = 14  # header 4, id, length 2, instruction, address 2, data length 2, CRC 2
 
     def __init__(
         self,
@@ -122,27 +107,10 @@ class DynamixelBus(SerialServoBus):
         servos: Sequence[ServoSpec],
         *,
         baud: int = 1_000_000,
-        exit_policy: ExitPolicy = ExitPolicy.HOLD,
-        rest_pose: ArrayLike | None = None,
-        retry: RetryPolicy = RetryPolicy(),
-        max_velocity: ArrayLike | None = None,
-        max_acceleration: ArrayLike | None = None,
-        return_delay_zero: bool = False,
         reboot_timeout: float = 3.0,
-        sysfs: Path = USB_SERIAL_SYSFS,
+        **options: Unpack[SerialOptions],
     ) -> None:
-        super().__init__(
-            port,
-            servos,
-            baud=baud,
-            exit_policy=exit_policy,
-            rest_pose=rest_pose,
-            retry=retry,
-            max_velocity=max_velocity,
-            max_acceleration=max_acceleration,
-            return_delay_zero=return_delay_zero,
-            sysfs=sysfs,
-        )
+        super().__init__(port, servos, baud=baud, **options)
         self.reboot_timeout = reboot_timeout
         self._ticks: dict[int, tuple[int, float]] = {}  # id -> (Realtime Tick [ms], monotonic time) last used
         self._clocks: dict[int, _ServoClock] = {}
@@ -201,43 +169,8 @@ class DynamixelBus(SerialServoBus):
     def _open_port(self) -> None:
         self._ticks.clear()
         self._clocks.clear()
-        self._port = open_port_handler(dxl.PortHandler, self.port, self.baud)
-        self._ph = dxl.PacketHandler(2.0)
-
-    def _send(self, servo_id: int, instruction: int, params: Sequence[int], reply_bytes: int) -> None:
-        n = len(params) + 3  # instruction + params + CRC
-        packet = [0] * (n + 7)
-        packet[4], packet[5], packet[6], packet[7] = servo_id, n & 0xFF, n >> 8, instruction
-        packet[8 : 8 + len(params)] = list(params)
-        result = self._ph.txPacket(self._port, packet)
-        if result != dxl.COMM_SUCCESS:
-            raise CommError(f"sending failed: {self._ph.getTxRxResult(result)}", servo_id=servo_id)
-        self._port.setPacketTimeout(reply_bytes)
-
-    def _rx_packet(self) -> tuple[list[int], bool]:
-        packet, result = self._ph.rxPacket(self._port, False)
-        return list(packet), result == dxl.COMM_SUCCESS
-
-    def _parse(self, packet: list[int]) -> Reply:
-        if len(packet) < 11:
-            raise CommError(f"status packet of {len(packet)} bytes is too short")
-        length = packet[5] | (packet[6] << 8)
-        if packet[7] != INST_STATUS or length < 4 or len(packet) < 7 + length:
-            raise CommError(f"malformed status packet from servo {packet[4]}", servo_id=packet[4])
-        return Reply(packet[4], packet[8], bytes(packet[9 : 9 + length - 4]))
-
-    def _status_reply_bytes(self, n_params: int) -> int:
-        return 11 + n_params
-
-    def _read_params(self, address: int, length: int) -> list[int]:
-        return [address & 0xFF, address >> 8, length & 0xFF, length >> 8]
-
-    def _write_params(self, address: int, data: bytes) -> list[int]:
-        return [address & 0xFF, address >> 8, *data]
-
-    def _instruction_error(self, error: int) -> str | None:
-        code = error & ~ALERT_BIT
-        return INSTRUCTION_ERRORS.get(code, f"error code {code}") if code else None
+        port = open_port_handler(dxl.PortHandler, self.port, self.baud)
+        self._wire = DynamixelPackets(port, DynamixelPackets.packet_handler())
 
     def _hardware_errors(self, reply: Reply, model: ServoModel) -> tuple[str, ...]:
         if not reply.error & ALERT_BIT:
@@ -248,76 +181,33 @@ class DynamixelBus(SerialServoBus):
     # ----------------------------------------------------------- discovery
     def _ping(self, servo_id: int) -> tuple[list[int], bool]:
         """Unicast ping: model numbers that answered (two = duplicate) and whether extra bytes were garbled."""
-        with self._io("model number", servo_id):
-            self._send(servo_id, INST_PING, [], PING_REPLY_BYTES)
-            reply = self._collect({servo_id: 3}, "model number")[servo_id]
-            models = [reply.params[0] | (reply.params[1] << 8)]
-            garbled = False
-            time.sleep(self.duplicate_window_s)
-            if self._port.getBytesAvailable():
-                self._port.setPacketTimeoutMillis(1000.0 * self.duplicate_window_s)
-                packet, ok = self._rx_packet()
-                second = self._parse(packet) if ok else None
-                if second is not None and second.id == servo_id and len(second.params) == 3:
-                    models.append(second.params[0] | (second.params[1] << 8))
-                elif not ok:
-                    garbled = True
-            return models, garbled
+        return identify(self, servo_id, INST_PING, [], 3, lambda p: p[0] | (p[1] << 8))
 
     def _broadcast_ping(self) -> tuple[dict[int, list[int]], int]:
-        """Every status packet answering a broadcast ping: id -> model numbers, and the corrupt frame count."""
+        """Every status packet answering a broadcast ping: id -> model numbers, and the corrupt frame count.
+        Listening ends once every configured id has answered and the line has been quiet a little."""
+        wire = self._wire
+        wanted = set(self.ids)
+
+        def pings(buf: bytes) -> list[tuple[int, int]]:
+            return [(sid, mf[0]) for sid, p in wire.ping_frames(buf)[0] if (mf := wire.ping_model(p)) is not None]
+
         with self._io("ping"):
-            packet = [0] * 10
-            packet[4], packet[5], packet[7] = BROADCAST_ID, 3, INST_PING
-            result = self._ph.txPacket(self._port, packet)
-            if result != dxl.COMM_SUCCESS:
-                raise CommError(f"broadcast ping failed: {self._ph.getTxRxResult(result)}")
-            wanted = set(self.ids)
-            window = (PING_SLOT_MS * (max(wanted) + 2) + 2 * 16.0 + 2.0) / 1000.0
-            start = last = time.monotonic()
-            buf = bytearray()
-            seen: set[int] = set()
-            while True:
-                chunk = self._port.readPort(4096)
-                now = time.monotonic()
-                if chunk:
-                    buf += chunk
-                    last = now
-                    seen = {int(i) for i, _ in _frames(self._ph, buf)[0]}
-                elif now - start > window or (wanted <= seen and now - last > 2 * self.duplicate_window_s):
-                    break
-                else:
-                    time.sleep(0.0002)
-        frames, corrupt = _frames(self._ph, buf)
+            window = (DXL_PING_SLOT_MS * (max(wanted) + 2) + 2 * 16.0 + 2.0) / 1000.0
+            buf = wire.broadcast_ping(window, 2 * self.duplicate_window_s, lambda b: wanted <= {i for i, _ in pings(b)})
         found: dict[int, list[int]] = {}
-        for sid, model in frames:
+        for sid, model in pings(buf):
             found.setdefault(sid, []).append(model)
-        return found, corrupt
+        return found, wire.ping_frames(buf)[1]
 
     def _discover(self) -> Discovery:
-        notes: list[str] = []
         try:
             found, corrupt = self._broadcast_ping()
         except CommError:
             found, corrupt = {}, 0
-        if corrupt:
-            notes.append(f"{corrupt} corrupt repl{'ies' if corrupt > 1 else 'y'} to the broadcast ping")
-        bad: set[int] = set()
-        for sid in self.ids:
-            if sid in found:
-                continue
-            for _ in range(max(1, self.retry_policy.attempts)):
-                try:
-                    models, garbled = self._ping(sid)
-                except CommError as e:
-                    if "corrupt" in str(e):
-                        bad.add(sid)
-                    continue
-                found[sid] = models
-                if garbled:
-                    bad.add(sid)
-                break
-        return Discovery({k: tuple(v) for k, v in found.items()}, frozenset(bad), tuple(notes))
+        asked, bad = ask_each(self, [i for i in self.ids if i not in found], self._ping)  # what the broadcast missed
+        found.update(asked)
+        return Discovery({k: tuple(v) for k, v in found.items()}, frozenset(bad), ping_notes(corrupt))
 
     # ----------------------------------------------------------- current limit (grippers)
     holding_modes = frozenset({CURRENT_BASED_POSITION})
@@ -486,31 +376,6 @@ class DynamixelBus(SerialServoBus):
                 self.write_register(s.id, Reg.GOAL_POSITION, s.calibration.rad_to_ticks(goal))
                 ack = self.write_register(s.id, Reg.TORQUE_ENABLE, 1)
                 self._raise_faults({s.id: ack}, None)
-
-
-def _frames(ph: Any, buf: bytes | bytearray) -> tuple[list[tuple[int, int]], int]:
-    """Ping status frames in a byte stream: [(id, model number)], and how many frames failed their CRC."""
-    out: list[tuple[int, int]] = []
-    corrupt = 0
-    i = 0
-    while True:
-        j = buf.find(b"\xff\xff\xfd\x00", i)
-        if j < 0 or j + 7 > len(buf):
-            break
-        length = buf[j + 5] | (buf[j + 6] << 8)
-        end = j + 7 + length
-        if end > len(buf):
-            corrupt += 1
-            break
-        frame = list(buf[j:end])
-        if length >= 4 and ph.updateCRC(0, frame, len(frame) - 2) == (frame[-2] | (frame[-1] << 8)):
-            if frame[7] == INST_STATUS and length == 7:
-                out.append((frame[4], frame[9] | (frame[10] << 8)))
-            i = end
-        else:
-            corrupt += 1
-            i = j + 3
-    return out, corrupt
 
 
 def _wrapped_ms(ms: float) -> float:

@@ -48,20 +48,18 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Mapping, Sequence
-from pathlib import Path
-from typing import Literal
+from typing import Literal, Unpack
 
 import scservo_sdk as scs
-from numpy.typing import ArrayLike
 
-from armctl.drivers.base import ExitPolicy, RetryPolicy, Sample, ServoBus, ServoSpec
+from armctl.drivers.base import Sample, ServoBus, ServoSpec
 from armctl.drivers.errors import CommError, ConfigError, ServoFault
-from armctl.drivers.serialbus import Discovery, Reply, SerialServoBus
-from armctl.drivers.serialport import USB_SERIAL_SYSFS, open_port_handler
+from armctl.drivers.handshake import Discovery, ask_each, identify, ping_notes
+from armctl.drivers.packets import INST_READ, FeetechPackets, Reply
+from armctl.drivers.serialbus import SerialOptions, SerialServoBus
+from armctl.drivers.serialport import open_port_handler
 from armctl.drivers.tables import Reg, ServoModel, decode, field_of
 
-INST_PING, INST_READ, INST_WRITE = 0x01, 0x02, 0x03
-BROADCAST_ID = 0xFE
 # State reads while a late reply may come cycle through this many longer lengths (the STS table has the
 # registers: Moving at 66, Present Current at 69; Feetech STS3215 memory table).
 STALE_LENGTHS = 3
@@ -82,10 +80,9 @@ class FeetechBus(SerialServoBus):
     """
 
     vendor = "feetech"
-    sdk = scs
+    packets = FeetechPackets
     reboots = False
     full_status_level = 1
-    sync_packet_bytes = 8  # header 2, id, length, instruction, address, data length, checksum
 
     def __init__(
         self,
@@ -94,13 +91,7 @@ class FeetechBus(SerialServoBus):
         *,
         baud: int = 1_000_000,
         protocol: Literal["sts", "scs"] = "sts",
-        exit_policy: ExitPolicy = ExitPolicy.HOLD,
-        rest_pose: ArrayLike | None = None,
-        retry: RetryPolicy = RetryPolicy(),
-        max_velocity: ArrayLike | None = None,
-        max_acceleration: ArrayLike | None = None,
-        return_delay_zero: bool = False,
-        sysfs: Path = USB_SERIAL_SYSFS,
+        **options: Unpack[SerialOptions],
     ) -> None:
         if protocol not in ("sts", "scs"):
             raise ConfigError(f"protocol must be 'sts' or 'scs', got {protocol!r}")
@@ -108,18 +99,7 @@ class FeetechBus(SerialServoBus):
         self._length_turn = 0  # the last of the longer state-read lengths used (``_state_length``)
         # id -> (position [rad], velocity [rad/s], monotonic time [s], refused since) of the last reply used
         self._last_used: dict[int, tuple[float, float, float, bool]] = {}
-        super().__init__(
-            port,
-            servos,
-            baud=baud,
-            exit_policy=exit_policy,
-            rest_pose=rest_pose,
-            retry=retry,
-            max_velocity=max_velocity,
-            max_acceleration=max_acceleration,
-            return_delay_zero=return_delay_zero,
-            sysfs=sysfs,
-        )
+        super().__init__(port, servos, baud=baud, **options)
         wrong = [s.joint for s, m in zip(self.servos, self.models) if m.big_endian != (protocol == "scs")]
         if wrong:
             raise ConfigError(
@@ -146,7 +126,8 @@ class FeetechBus(SerialServoBus):
 
             def once(sid: int = sid) -> dict[int, Reply]:
                 with self._io(name):
-                    self._send(sid, INST_READ, self._read_params(start, length), self._status_reply_bytes(length))
+                    params = self.packets.read_params(start, length)
+                    self._wire.send(sid, INST_READ, params, self.packets.status_reply_bytes(length))
                     replies, error = self._collect_partial({sid: length}, name)
                     if state:
                         replies, stale = self._fresh_replies(replies, start)
@@ -214,42 +195,8 @@ class FeetechBus(SerialServoBus):
     # ----------------------------------------------------------- packet layer
     def _open_port(self) -> None:
         self._last_used.clear()
-        self._port = open_port_handler(scs.PortHandler, self.port, self.baud)
-        # Sets the SDK's global byte order; nothing here depends on it.
-        self._ph = scs.PacketHandler(1 if self.protocol == "scs" else 0)
-
-    def _send(self, servo_id: int, instruction: int, params: Sequence[int], reply_bytes: int) -> None:
-        packet = [0] * (6 + len(params))
-        packet[2], packet[3], packet[4] = servo_id, len(params) + 2, instruction
-        packet[5 : 5 + len(params)] = list(params)
-        result = self._ph.txPacket(self._port, packet)
-        if result != scs.COMM_SUCCESS:
-            raise CommError(f"sending failed: {self._ph.getTxRxResult(result)}", servo_id=servo_id)
-        self._port.setPacketTimeout(reply_bytes)
-
-    def _rx_packet(self) -> tuple[list[int], bool]:
-        packet, result = self._ph.rxPacket(self._port)
-        return list(packet), result == scs.COMM_SUCCESS
-
-    def _parse(self, packet: list[int]) -> Reply:
-        if len(packet) < 6:
-            raise CommError(f"status packet of {len(packet)} bytes is too short")
-        length = packet[3]
-        if length < 2 or len(packet) < length + 4:
-            raise CommError(f"malformed status packet from servo {packet[2]}", servo_id=packet[2])
-        return Reply(packet[2], packet[4], bytes(packet[5 : 5 + length - 2]))
-
-    def _status_reply_bytes(self, n_params: int) -> int:
-        return 6 + n_params
-
-    def _read_params(self, address: int, length: int) -> list[int]:
-        return [address, length]
-
-    def _write_params(self, address: int, data: bytes) -> list[int]:
-        return [address, *data]
-
-    def _instruction_error(self, error: int) -> str | None:
-        return None  # a Feetech status byte carries hardware error bits only
+        port = open_port_handler(scs.PortHandler, self.port, self.baud)
+        self._wire = FeetechPackets(port, FeetechPackets.packet_handler(big_endian=self.protocol == "scs"))
 
     def _hardware_errors(self, reply: Reply, model: ServoModel) -> tuple[str, ...]:
         return model.decode_errors(reply.error)
@@ -272,85 +219,31 @@ class FeetechBus(SerialServoBus):
         """Model Number of ``servo_id`` (and of a second servo answering on that id, if any)."""
         model = self._model_of(servo_id)
         reg = model.reg(Reg.MODEL_NUMBER)
-        with self._io("model number", servo_id):
-            self._send(servo_id, INST_READ, self._read_params(reg.address, reg.size), 6 + reg.size)
-            reply = self._collect({servo_id: reg.size}, "model number")[servo_id]
-            numbers = [decode(model, reg, reply.params)]
-            garbled = False
-            time.sleep(self.duplicate_window_s)
-            if self._port.getBytesAvailable():
-                self._port.setPacketTimeoutMillis(1000.0 * self.duplicate_window_s)
-                packet, ok = self._rx_packet()
-                second = self._parse(packet) if ok else None
-                if second is not None and second.id == servo_id and len(second.params) == reg.size:
-                    numbers.append(decode(model, reg, second.params))
-                elif not ok:
-                    garbled = True
-            return numbers, garbled
+        params = self.packets.read_params(reg.address, reg.size)
+        return identify(self, servo_id, INST_READ, params, reg.size, lambda p: decode(model, reg, p))
 
     def _broadcast_ping(self) -> tuple[dict[int, int], int]:
         """Status packets answering a broadcast ping: id -> how many answered, and corrupt frames."""
         with self._io("ping"):
-            result = self._ph.txPacket(self._port, [0, 0, BROADCAST_ID, 2, INST_PING, 0])
-            if result != scs.COMM_SUCCESS:
-                raise CommError(f"broadcast ping failed: {self._ph.getTxRxResult(result)}")
             window = (2 * 16.0 + 2.0 + 0.06 * len(self.ids) * 6 + 3.0 * len(self.ids)) / 1000.0
-            start = last = time.monotonic()
-            buf = bytearray()
-            while True:
-                chunk = self._port.readPort(4096)
-                now = time.monotonic()
-                if chunk:
-                    buf += chunk
-                    last = now
-                elif now - start > window or (buf and now - last > 2 * self.duplicate_window_s):
-                    break
-                else:
-                    time.sleep(0.0002)
+            frames, corrupt = self._wire.ping_frames(self._wire.broadcast_ping(window, 2 * self.duplicate_window_s))
         counts: dict[int, int] = {}
-        corrupt = 0
-        i = 0
-        while True:
-            j = buf.find(b"\xff\xff", i)
-            if j < 0 or j + 6 > len(buf):
-                break
-            frame = buf[j : j + 6]
-            if frame[3] == 2 and (~sum(frame[2:5]) & 0xFF) == frame[5] and frame[2] < BROADCAST_ID:
-                counts[frame[2]] = counts.get(frame[2], 0) + 1
-                i = j + 6
-            else:
-                corrupt += 1
-                i = j + 1
+        for sid, _ in frames:
+            counts[sid] = counts.get(sid, 0) + 1
         return counts, corrupt
 
     def _discover(self) -> Discovery:
-        notes: list[str] = []
         try:
             answered, corrupt = self._broadcast_ping()
         except CommError:
             answered, corrupt = {}, 0
-        if corrupt:
-            notes.append(f"{corrupt} corrupt repl{'ies' if corrupt > 1 else 'y'} to the broadcast ping")
-        found: dict[int, tuple[int, ...]] = {}
-        bad: set[int] = set()
-        for sid in self.ids:
-            for _ in range(max(1, self.retry_policy.attempts)):
-                try:
-                    numbers, garbled = self._read_model(sid)
-                except CommError as e:
-                    if "corrupt" in str(e):
-                        bad.add(sid)
-                    continue
-                if answered.get(sid, 0) > len(numbers):
-                    numbers = numbers * answered[sid]
-                found[sid] = tuple(numbers)
-                if garbled:
-                    bad.add(sid)
-                break
+        asked, bad = ask_each(self, self.ids, self._read_model)
+        # two servos on one id answer a broadcast ping each, where a read may get only one answer through
+        found = {sid: tuple(n * answered[sid] if answered.get(sid, 0) > len(n) else n) for sid, n in asked.items()}
         for sid, n in answered.items():
             if sid not in found and sid not in self.ids:
                 found[sid] = (-1,) * n  # answers a ping, model unknown (not configured)
-        return Discovery(found, frozenset(bad), tuple(notes))
+        return Discovery(found, frozenset(bad), ping_notes(corrupt))
 
     # ----------------------------------------------------------- reboot
     def _reboot(self, ids: tuple[int, ...]) -> None:

@@ -28,35 +28,20 @@ from __future__ import annotations
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
 from armctl.drivers.base import ServoBus
-from armctl.drivers.errors import ArmError, CommError, ConfigError, PortError
-from armctl.drivers.serialport import exclusive_port_handler, latency_timer_ms
-from armctl.drivers.tables import (
-    DYNAMIXEL_BAUD,
-    DYNAMIXEL_MODELS,
-    FEETECH_BAUD,
-    FEETECH_MODELS,
-    Reg,
-    model_key_by_number,
-)
+from armctl.drivers.errors import ArmError, CommError, ConfigError
+from armctl.drivers.link import Link
+from armctl.drivers.packets import INST_PING, DynamixelPackets, Vendor
+from armctl.drivers.tables import DYNAMIXEL_BAUD, FEETECH_BAUD, FEETECH_MODELS, Reg, model_key_by_number
 
-Vendor = Literal["dynamixel", "feetech"]
 VENDORS: tuple[Vendor, ...] = ("dynamixel", "feetech")
 
-BROADCAST_ID = 0xFE
-INST_PING, INST_READ, INST_WRITE = 0x01, 0x02, 0x03
-DXL_STATUS = 0x55
-DXL_PING_SLOT_MS = 3.0  # each id answers a Protocol 2.0 broadcast ping in its own slot [ms]
-
-# Factory settings of new servos: STS/SCS ship at 1 Mbit/s, X-series at 57600, both as id 1.
-FACTORY_BAUD: dict[Vendor, int] = {"feetech": 1_000_000, "dynamixel": 57_600}
-FACTORY_ID = 1
-
-# Baud rates to try, most likely first (the factory rate, then the fast ones).
+# Baud rates to try, most likely first (the factory rate: STS/SCS ship at 1 Mbit/s, X-series at 57600;
+# then the fast ones).
 DEFAULT_BAUDS: dict[Vendor, tuple[int, ...]] = {
     "dynamixel": (57_600, 1_000_000, 115_200, 2_000_000, 3_000_000, 4_000_000, 9_600),
     "feetech": (1_000_000, 500_000, 250_000, 128_000, 115_200, 76_800, 57_600, 38_400),
@@ -115,266 +100,50 @@ class ScanReport:
 Progress = Callable[[str, int, float, int], None]
 
 
-# ----------------------------------------------------------------- the link
-class _Link:
-    """One vendor's SDK port and packet handler on ``port``, at a baud rate that can change."""
-
-    def __init__(self, port: str, vendor: Vendor) -> None:
-        self.vendor = vendor
-        self.port_name = port
-        if vendor == "dynamixel":
-            import dynamixel_sdk as sdk
-
-            self._sdk: Any = sdk
-            self.ph: Any = sdk.PacketHandler(2.0)
-        else:
-            import scservo_sdk as sdk
-
-            self._sdk = sdk
-            self.ph = sdk.PacketHandler(0)  # framing only; values are decoded here, never by the SDK
-        self.port: Any = exclusive_port_handler(sdk.PortHandler, port)
-        # the SDK keeps a fixed list of rates; the port itself takes any rate the adapter can do
-        self.port.getCFlagBaud = lambda baud: int(baud)
-        latency = latency_timer_ms(port)
-        self.latency_ms = 2.0 if latency is None else float(latency)
-        self.baud: int | None = None
-
-    def set_baud(self, baud: int) -> None:
-        if self.baud == baud:
-            return
-        self.port.baudrate = int(baud)
-        try:
-            if not self.port.setupPort(int(baud)):
-                raise PortError(f"cannot set {self.port_name} to {baud} baud")
-        except PortError:
-            raise
-        except (OSError, ValueError) as e:
-            raise PortError(f"cannot set {self.port_name} to {baud} baud: {e}") from e
-        self.baud = int(baud)
-
-    def close(self) -> None:
-        try:
-            self.port.closePort()
-        except Exception:  # noqa: BLE001 - closing never raises
-            pass
-
-    def __enter__(self) -> "_Link":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-    # timing
-    def byte_ms(self) -> float:
-        assert self.baud is not None
-        return 10_000.0 / self.baud
-
-    def reply_timeout_ms(self, reply_bytes: int, slow: bool = False) -> float:
-        """How long to wait for one reply [ms]: the adapter's latency both ways, the bytes, the
-        servo's default return delay (0.5 ms); ``slow`` triples it for a second try."""
-        t = 2.0 * self.latency_ms + 2.0 + reply_bytes * self.byte_ms() + 0.5
-        return 3.0 * t + 10.0 if slow else t
-
-    # packets
-    def _send(self, servo_id: int, inst: int, params: Sequence[int]) -> None:
-        if self.vendor == "dynamixel":
-            n = len(params) + 3
-            pkt = [0] * (n + 7)
-            pkt[4], pkt[5], pkt[6], pkt[7] = servo_id, n & 0xFF, n >> 8, inst
-            pkt[8 : 8 + len(params)] = list(params)
-        else:
-            pkt = [0] * (6 + len(params))
-            pkt[2], pkt[3], pkt[4] = servo_id, len(params) + 2, inst
-            pkt[5 : 5 + len(params)] = list(params)
-        self.port.is_using = False
-        try:
-            result = self.ph.txPacket(self.port, pkt)
-        except (OSError, ValueError) as e:
-            raise PortError(f"serial port {self.port_name} failed ({e}); was the adapter unplugged?") from e
-        finally:
-            self.port.is_using = False
-        if result != self._sdk.COMM_SUCCESS:
-            raise CommError(f"sending to servo {servo_id} failed: {self.ph.getTxRxResult(result)}", servo_id=servo_id)
-
-    def _receive(self, servo_id: int, timeout_ms: float) -> tuple[int, bytes] | None:
-        """(status byte, parameters) of the reply from ``servo_id``, or None if none came in time."""
-        self.port.setPacketTimeoutMillis(timeout_ms)
-        deadline = time.monotonic() + timeout_ms / 1000.0
-        while True:
-            try:
-                if self.vendor == "dynamixel":
-                    packet, result = self.ph.rxPacket(self.port, False)
-                else:
-                    packet, result = self.ph.rxPacket(self.port)
-            except IndexError:  # the Feetech SDK on a short packet
-                return None
-            except OSError as e:
-                raise PortError(f"serial port {self.port_name} failed ({e}); was the adapter unplugged?") from e
-            finally:
-                self.port.is_using = False
-            if result != self._sdk.COMM_SUCCESS:
-                return None
-            packet = list(packet)
-            reply = self._parse(packet)
-            if reply is not None and reply[0] == servo_id:
-                return reply[1], reply[2]
-            remaining = (deadline - time.monotonic()) * 1000.0
-            if remaining <= 0:
-                return None
-            self.port.setPacketTimeoutMillis(remaining)
-
-    def _parse(self, packet: list[int]) -> tuple[int, int, bytes] | None:
-        if self.vendor == "dynamixel":
-            if len(packet) < 11 or packet[7] != DXL_STATUS:
-                return None
-            length = packet[5] | (packet[6] << 8)
-            if len(packet) < 7 + length or length < 4:
-                return None
-            return packet[4], packet[8], bytes(packet[9 : 9 + length - 4])
-        if len(packet) < 6 or len(packet) < packet[3] + 4:
-            return None
-        return packet[2], packet[4], bytes(packet[5 : 5 + packet[3] - 2])
-
-    def transact(self, servo_id: int, inst: int, params: Sequence[int], n_reply: int, *, slow: bool = False
-                 ) -> tuple[int, bytes] | None:
-        """One request and its validated reply (None if none; a wrong length counts as none)."""
-        overhead = 11 if self.vendor == "dynamixel" else 6
-        self._send(servo_id, inst, params)
-        reply = self._receive(servo_id, self.reply_timeout_ms(overhead + n_reply, slow))
-        if reply is None or len(reply[1]) != n_reply:
-            return None
-        return reply
-
-    def read(self, servo_id: int, address: int, size: int, *, attempts: int = 3) -> bytes:
-        """Raw bytes of a register block; CommError after ``attempts`` silent tries."""
-        params = [address & 0xFF, address >> 8, size & 0xFF, size >> 8] if self.vendor == "dynamixel" else [address, size]
-        for k in range(attempts):
-            reply = self.transact(servo_id, INST_READ, params, size, slow=k > 0)
-            if reply is not None:
-                return reply[1]
-        raise CommError(f"servo {servo_id} did not answer a read of address {address} at {self.baud} baud",
-                        servo_id=servo_id, attempts=attempts)
-
-    def write(self, servo_id: int, address: int, data: Sequence[int], *, attempts: int = 3, what: str = "") -> None:
-        """Write bytes and wait for the acknowledgement; CommError after ``attempts``."""
-        params = [address & 0xFF, address >> 8, *data] if self.vendor == "dynamixel" else [address, *data]
-        for k in range(attempts):
-            reply = self.transact(servo_id, INST_WRITE, params, 0, slow=k > 0)
-            if reply is not None:
-                if self.vendor == "dynamixel" and reply[0] & 0x7F:
-                    raise CommError(f"servo {servo_id} refused the write of {what or address} (error {reply[0] & 0x7F})",
-                                    servo_id=servo_id, register=what or None)
-                return
-        raise CommError(f"servo {servo_id} did not acknowledge the write of {what or address} at {self.baud} baud",
-                        servo_id=servo_id, register=what or None, attempts=attempts)
-
-    def ping(self, servo_id: int, *, slow: bool = False) -> FoundServo | None:
-        """Unicast ping; on an answer, identify the servo (model number, firmware)."""
-        if self.vendor == "dynamixel":
-            reply = self.transact(servo_id, INST_PING, [], 3, slow=slow)
-            if reply is None:
-                return None
-            p = reply[1]
-            return self._dxl_found(servo_id, p[0] | (p[1] << 8), p[2])
-        reply = self.transact(servo_id, INST_PING, [], 0, slow=slow)
-        if reply is None:
-            return None
-        return self._feetech_identify(servo_id)
-
-    def _dxl_found(self, servo_id: int, number: int, firmware: int) -> FoundServo:
-        assert self.baud is not None
-        return FoundServo("dynamixel", servo_id, self.baud, number, model_key_by_number("dynamixel", number),
-                          str(firmware), "2.0")
-
-    def _feetech_identify(self, servo_id: int) -> FoundServo:
-        """Model number (little-endian on STS, big-endian on SCS: whichever is a known model) and firmware."""
-        assert self.baud is not None
-        raw = self.read(servo_id, *_FEETECH_MODEL)
-        le, be = raw[0] | (raw[1] << 8), (raw[0] << 8) | raw[1]
-        sts = {m.model_number: k for k, m in FEETECH_MODELS.items() if not m.big_endian}
-        scs = {m.model_number: k for k, m in FEETECH_MODELS.items() if m.big_endian}
-        if le in sts:
-            number, key, protocol = le, sts[le], "sts"
-        elif be in scs:
-            number, key, protocol = be, scs[be], "scs"
-        else:
-            number, key, protocol = le, None, "sts"
-        try:
-            fw = self.read(servo_id, *_FEETECH_FIRMWARE, attempts=2)
-            firmware: str | None = f"{fw[0]}.{fw[1]}"
-        except CommError:
-            firmware = None
-        return FoundServo("feetech", servo_id, self.baud, number, key, firmware, protocol)
-
-    def broadcast_ping(self, max_id: int) -> tuple[list[tuple[int, bytes]], int]:
-        """Every status packet answering a broadcast ping: [(id, params)] and the count of corrupt frames.
-
-        The window covers the Dynamixel slots up to ``max_id``; listening stops
-        early once the line has been quiet for a few slots after the last reply.
-        """
-        self._send(BROADCAST_ID, INST_PING, [])
-        frame_ms = (14 if self.vendor == "dynamixel" else 6) * self.byte_ms()
-        slot = max(DXL_PING_SLOT_MS, frame_ms + 1.0) if self.vendor == "dynamixel" else frame_ms + 0.5
-        window = (slot * (max_id + 2) if self.vendor == "dynamixel" else slot * 4) + 2.0 * self.latency_ms + 3.0
-        quiet = 4.0 * slot + 2.0 * self.latency_ms + 2.0
-        start = last = time.monotonic()
-        buf = bytearray()
-        while True:
-            try:
-                chunk = self.port.readPort(4096)
-            except OSError as e:
-                raise PortError(f"serial port {self.port_name} failed ({e}); was the adapter unplugged?") from e
-            now = time.monotonic()
-            if chunk:
-                buf += chunk
-                last = now
-            elif (now - start) * 1000.0 > window or (buf and (now - last) * 1000.0 > quiet):
-                break
-            else:
-                time.sleep(0.0002)
-        return self._frames(bytes(buf))
-
-    def _frames(self, buf: bytes) -> tuple[list[tuple[int, bytes]], int]:
-        out: list[tuple[int, bytes]] = []
-        corrupt = 0
-        i = 0
-        if self.vendor == "dynamixel":
-            while True:
-                j = buf.find(b"\xff\xff\xfd\x00", i)
-                if j < 0 or j + 7 > len(buf):
-                    break
-                length = buf[j + 5] | (buf[j + 6] << 8)
-                end = j + 7 + length
-                if end > len(buf) or length < 4:
-                    corrupt += 1
-                    i = j + 3
-                    continue
-                frame = list(buf[j:end])
-                if self.ph.updateCRC(0, frame, len(frame) - 2) == (frame[-2] | (frame[-1] << 8)) and frame[7] == DXL_STATUS:
-                    out.append((frame[4], bytes(frame[9:-2])))
-                    i = end
-                else:
-                    corrupt += 1
-                    i = j + 3
-            return out, corrupt
-        while True:
-            j = buf.find(b"\xff\xff", i)
-            if j < 0 or j + 6 > len(buf):
-                if j >= 0 and len(buf) - j > 2:
-                    corrupt += 1
-                break
-            frame = buf[j : j + 6]
-            if frame[3] == 2 and (~sum(frame[2:5]) & 0xFF) == frame[5] and frame[2] < BROADCAST_ID:
-                out.append((frame[2], b""))
-                i = j + 6
-            else:
-                corrupt += 1
-                i = j + 1
-        return out, corrupt
+# ----------------------------------------------------------------- identify
+def _ping(link: Link, servo_id: int, *, slow: bool = False) -> FoundServo | None:
+    """Unicast ping; on an answer, identify the servo (model number, firmware)."""
+    if link.vendor == "dynamixel":
+        reply = link.transact(servo_id, INST_PING, [], 3, slow=slow)
+        return None if reply is None else _dxl_found(link, servo_id, reply.params)
+    reply = link.transact(servo_id, INST_PING, [], 0, slow=slow)
+    return None if reply is None else _feetech_identify(link, servo_id)
 
 
-def _open(port: str, vendor: Vendor) -> _Link:
-    return _Link(port, vendor)
+def _dxl_found(link: Link, servo_id: int, params: bytes) -> FoundServo | None:
+    """The servo a Dynamixel ping reply's parameters name (model number, firmware), None if malformed."""
+    assert link.baud is not None
+    model = DynamixelPackets.ping_model(params)
+    if model is None:
+        return None
+    number, firmware = model
+    return FoundServo("dynamixel", servo_id, link.baud, number, model_key_by_number("dynamixel", number),
+                      str(firmware), "2.0")
+
+
+def _feetech_identify(link: Link, servo_id: int) -> FoundServo:
+    """Model number (little-endian on STS, big-endian on SCS: whichever is a known model) and firmware."""
+    assert link.baud is not None
+    raw = link.read(servo_id, *_FEETECH_MODEL)
+    le, be = raw[0] | (raw[1] << 8), (raw[0] << 8) | raw[1]
+    sts = {m.model_number: k for k, m in FEETECH_MODELS.items() if not m.big_endian}
+    scs = {m.model_number: k for k, m in FEETECH_MODELS.items() if m.big_endian}
+    if le in sts:
+        number, key, protocol = le, sts[le], "sts"
+    elif be in scs:
+        number, key, protocol = be, scs[be], "scs"
+    else:
+        number, key, protocol = le, None, "sts"
+    try:
+        fw = link.read(servo_id, *_FEETECH_FIRMWARE)
+        firmware: str | None = f"{fw[0]}.{fw[1]}"
+    except CommError:
+        firmware = None
+    return FoundServo("feetech", servo_id, link.baud, number, key, firmware, protocol)
+
+
+def _open(port: str, vendor: Vendor) -> Link:
+    return Link(port, vendor)
 
 
 def _check_vendor(vendor: str) -> Vendor:
@@ -442,25 +211,26 @@ def scan(
     return report
 
 
-def _scan_baud(link: _Link, baud: int, ids: tuple[int, ...], step: Callable[[float], None]) -> list[FoundServo]:
+def _scan_baud(link: Link, baud: int, ids: tuple[int, ...], step: Callable[[float], None]) -> list[FoundServo]:
     link.set_baud(baud)
     found: dict[int, FoundServo] = {}
     if link.vendor == "dynamixel":
         frames, _ = link.broadcast_ping(max(ids))
         for sid, params in frames:
-            if len(params) == 3 and sid not in found:
-                found[sid] = link._dxl_found(sid, params[0] | (params[1] << 8), params[2])
+            s = None if sid in found else _dxl_found(link, sid, params)
+            if s is not None:
+                found[sid] = s
         step(0.5)
         if found:  # the broadcast may have lost one under load: ask the silent ids in range once
             for sid in ids:
                 if sid not in found:
-                    s = link.ping(sid, slow=True)
+                    s = _ping(link, sid, slow=True)
                     if s is not None:
                         found[sid] = s
     else:
         silent = []
         for n, sid in enumerate(ids):
-            s = link.ping(sid)
+            s = _ping(link, sid)
             if s is None:
                 silent.append(sid)
             else:
@@ -468,7 +238,7 @@ def _scan_baud(link: _Link, baud: int, ids: tuple[int, ...], step: Callable[[flo
             step((n + 1) / len(ids) * (0.8 if found else 1.0))
         if found:
             for sid in silent:
-                s = link.ping(sid, slow=True)
+                s = _ping(link, sid, slow=True)
                 if s is not None:
                     found[sid] = s
     return [found[i] for i in sorted(found)]
@@ -515,7 +285,7 @@ def find_single(
             named = {s.id: s for s in _scan_baud(link, baud, wanted, lambda f: None)}
             for sid, params in frames:
                 if sid not in named:
-                    s = link.ping(sid, slow=True)
+                    s = _ping(link, sid, slow=True)
                     if s is not None:
                         named[sid] = s
             answers.extend(named.values())
@@ -585,7 +355,7 @@ def setup_servo(
             sid = int(new_id)
         if baud != before.baud:
             try:
-                link.write(sid, addr["baud"], [BAUD_VALUES[v][baud]], what="baud rate", attempts=1)
+                link.write(sid, addr["baud"], [BAUD_VALUES[v][baud]], what="baud rate", retry=False)
             except CommError:
                 pass  # the acknowledgement may already come at the new rate: the ping below tells
             link.set_baud(baud)
@@ -593,7 +363,7 @@ def setup_servo(
             link.write(sid, lock, [1], what="lock")  # type: ignore[arg-type]
         after = None
         for k in range(5):
-            after = link.ping(sid, slow=k > 0)
+            after = _ping(link, sid, slow=k > 0)
             if after is not None:
                 break
             time.sleep(0.02)
@@ -620,6 +390,3 @@ def read_raw_positions(bus: ServoBus, samples: int = 1) -> np.ndarray:
     reads = np.array([[int(reader(i, Reg.PRESENT_POSITION)) for i in ids] for _ in range(max(1, samples))])
     return np.rint(np.median(reads, axis=0)).astype(np.int64)
 
-
-def known_models(vendor: Vendor) -> tuple[str, ...]:
-    return tuple(DYNAMIXEL_MODELS if vendor == "dynamixel" else FEETECH_MODELS)

@@ -28,7 +28,7 @@ from numpy.typing import ArrayLike
 
 from armctl.drivers.base import ExitPolicy, JointState, RetryPolicy, ServoBus, ServoSpec, ServoStatus
 from armctl.drivers.errors import ConfigError, HandshakeError, ModelError, ServoFault
-from armctl.drivers.serialbus import glide_to, per_joint
+from armctl.drivers.motion import glide_to, per_joint
 from armctl.drivers.tables import ALL_MODELS, Reg
 from armctl.sim.world import World
 

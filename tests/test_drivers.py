@@ -32,9 +32,10 @@ from simbus import BusHandle, start_bus
 
 from armctl.drivers.base import ExitPolicy, RetryPolicy, ServoBus, ServoSpec
 from armctl.drivers.calibration import JointCalibration, from_lerobot
-from armctl.drivers.dynamixel import DynamixelBus, _frames
+from armctl.drivers.dynamixel import DynamixelBus
 from armctl.drivers.errors import CommError, ConfigError, HandshakeError, LimitError, PortError, ServoFault
 from armctl.drivers.feetech import FeetechBus
+from armctl.drivers.packets import DynamixelPackets, FeetechPackets
 from armctl.drivers.serialport import latency_warning, open_port_handler, open_serial
 from armctl.drivers.sim import SimDriver
 from armctl.drivers.tables import Reg
@@ -604,13 +605,34 @@ def test_configuration_mistakes_are_refused_before_any_io() -> None:
 
 def test_broadcast_ping_frames_and_duplicates_are_parsed() -> None:
     status = protocol_dxl.status
-    ph = dynamixel_sdk.PacketHandler(2.0)
+    packets = DynamixelPackets(None, dynamixel_sdk.PacketHandler(2.0))
     wire = status(1, 0, bytes([0xB0, 0x04, 46])) + status(1, 0, bytes([0xB0, 0x04, 46])) + status(2, 0, b"\x24\x04\x2e")
     broken = bytearray(status(3, 0, b"\x24\x04\x2e"))
     broken[-1] ^= 0xFF
-    frames, corrupt = _frames(ph, wire + bytes(broken))
-    assert frames == [(1, 1200), (1, 1200), (2, 1060)]
+    frames, corrupt = packets.ping_frames(wire + bytes(broken))
+    assert [(sid, packets.ping_model(p)) for sid, p in frames] == [(1, (1200, 46)), (1, (1200, 46)), (2, (1060, 46))]
     assert corrupt == 1
+
+
+@pytest.mark.parametrize("vendor", ["dynamixel", "feetech"])
+def test_broadcast_ping_scan_counts_a_cut_frame_and_reads_on_past_a_garbled_length(vendor: str) -> None:
+    """One scanner serves the bus's handshake and ``armctl scan``/``armctl setup-servo``: a reply cut short
+    by the end of the listening window is a corrupt reply (two servos on one id, a noisy line), and a frame
+    whose length field is garbled does not hide the servos answering after it."""
+    if vendor == "dynamixel":
+        packets: DynamixelPackets | FeetechPackets = DynamixelPackets(None, dynamixel_sdk.PacketHandler(2.0))
+        ping = [protocol_dxl.status(i, 0, b"\xb0\x04\x2e") for i in (1, 2, 3)]
+        garbled = bytearray(ping[0])
+        garbled[5] = 0xF0  # LEN far past the stream's end
+    else:
+        packets = FeetechPackets(None, scservo_sdk.PacketHandler(0))
+        ping = [protocol_feetech.status(i, 0, b"") for i in (1, 2, 3)]
+        garbled = bytearray(ping[0])
+        garbled[3] = 0x09
+    frames, corrupt = packets.ping_frames(bytes(garbled) + ping[1] + ping[2])
+    assert [sid for sid, _ in frames] == [2, 3] and corrupt == 1
+    frames, corrupt = packets.ping_frames(ping[0] + ping[1][:-2])
+    assert [sid for sid, _ in frames] == [1] and corrupt == 1
 
 
 # ---------------------------------------------------------------- SDK quirks on a bare pty

@@ -27,9 +27,10 @@ from hypothesis import strategies as st
 
 from armctl.drivers.base import ServoSpec
 from armctl.drivers.calibration import JointCalibration
-from armctl.drivers.dynamixel import DynamixelBus, _frames
+from armctl.drivers.dynamixel import DynamixelBus
 from armctl.drivers.errors import CommError
 from armctl.drivers.feetech import FeetechBus
+from armctl.drivers.packets import DynamixelPackets
 from armctl.sim import protocol_dxl, protocol_feetech
 from armctl.sim.bus import build, load_arm
 from armctl.sim.framing import Packet
@@ -235,11 +236,11 @@ def driver(name: str) -> Any:
     if name == "dynamixel":
         specs = [ServoSpec(f"j{i}", i, "xl330-m288", JointCalibration(2048, 1, -1.0, 1.0)) for i in ids]
         bus = DynamixelBus("fuzz", specs)
-        bus._ph = dxl_sdk.PacketHandler(2.0)
+        bus._wire = bus.packets(None, dxl_sdk.PacketHandler(2.0))  # the port: each case's FakePort
     else:
         specs = [ServoSpec(f"j{i}", i, "sts3215", JointCalibration(2048, 1, -1.0, 1.0)) for i in ids]
         bus = FeetechBus("fuzz", specs)
-        bus._ph = scs_sdk.PacketHandler(0)
+        bus._wire = bus.packets(None, scs_sdk.PacketHandler(0))
     bus.settle_s = 0.0  # the drain's wait for stragglers: none come from a fake line
     return bus
 
@@ -264,7 +265,7 @@ def test_driver_takes_only_whole_valid_replies_of_the_right_servo_and_length(nam
             pieces.insert(data.draw(st.integers(0, len(pieces))), data.draw(right(sid)))
     line = b"".join(pieces)
     port = FakePort(chunked(line, data.draw(st.lists(st.integers(1, 40), max_size=16))))
-    bus._port = port
+    bus._wire.port = port
     if data.draw(st.booleans()):
         bus._suspects = {i: time.monotonic() + 1.0 for i in bus.ids}  # after a failure: watch for late replies
 
@@ -287,19 +288,19 @@ def test_driver_takes_only_whole_valid_replies_of_the_right_servo_and_length(nam
 
 @FUZZ
 @given(pieces=streams(protocol_dxl, status=True))
-def test_dynamixel_broadcast_ping_scan_counts_only_valid_ping_frames(pieces: list[bytes]) -> None:
+def test_dynamixel_broadcast_ping_scan_yields_only_whole_valid_status_frames(pieces: list[bytes]) -> None:
     line = b"".join(pieces)
-    ph = dxl_sdk.PacketHandler(2.0)
-    found, corrupt = timed(lambda: _frames(ph, line))
-    assert corrupt >= 0
-    for sid, model in found:  # each one a whole, CRC-valid ping status (LEN 7) on the line
-        head = protocol_dxl.HEADER + bytes([sid, 7, 0, protocol_dxl.Inst.STATUS])
+    wire = DynamixelPackets(None, dxl_sdk.PacketHandler(2.0))
+    found, corrupt = timed(lambda: wire.ping_frames(line))
+    for sid, params in found:  # each one a whole, CRC-valid status packet on the line
+        n = len(params) + 4
+        head = protocol_dxl.HEADER + bytes([sid, n & 0xFF, n >> 8, protocol_dxl.Inst.STATUS])
         starts = [j for j in range(len(line)) if line.startswith(head, j)]
         assert any(
-            len(f := line[j : j + 14]) == 14 and protocol_dxl.crc16(f[:-2]) == f[-2] | (f[-1] << 8)
-            and f[9] | (f[10] << 8) == model
+            len(f := line[j : j + 7 + n]) == 7 + n and protocol_dxl.crc16(f[:-2]) == f[-2] | (f[-1] << 8)
+            and f[9:-2] == params
             for j in starts
-        ), (sid, model, line.hex())
+        ), (sid, params.hex(), line.hex())
 
 
 # ------------------------------------------------------------------ the virtual bus over its pty
