@@ -12,6 +12,9 @@ Kinds that act on a servo's replies (the instruction itself is carried out):
 - ``delay``     the reply comes ``ms`` later (default 10 ms: inside the client's timeout)
 - ``late``      the reply comes ``ms`` later (default 100 ms: after the client gave up)
 - ``stray``     ``bytes`` random bytes (default 3) go on the wire before the reply
+- ``errbit``    the reply's status byte says ``error`` (default ``overload``) though the servo has none,
+                its checksum made valid: a frame garbled the one way in 256 that Feetech's one-byte
+                checksum passes (the servo's error register, read again, shows nothing)
 
 Kinds that act on the servo:
 
@@ -57,6 +60,7 @@ class FaultKind(enum.Enum):
     DELAY = "delay"
     LATE = "late"
     STRAY = "stray"
+    ERRBIT = "errbit"
     LOST = "lost"
     SILENT = "silent"
     HWERROR = "hwerror"
@@ -64,7 +68,7 @@ class FaultKind(enum.Enum):
 
 
 REPLY_KINDS = frozenset({FaultKind.DROP, FaultKind.CORRUPT, FaultKind.TRUNCATE, FaultKind.DELAY,
-                         FaultKind.LATE, FaultKind.STRAY})
+                         FaultKind.LATE, FaultKind.STRAY, FaultKind.ERRBIT})
 SCHEDULED_KINDS = frozenset({FaultKind.HWERROR, FaultKind.VANISH})
 PACKET_KINDS = frozenset({"ping", "read", "write", "reg_write", "action", "factory_reset", "reboot", "clear",
                           "sync_read", "sync_write", "fast_sync_read", "bulk_read", "bulk_write",
@@ -80,6 +84,7 @@ KEYS: dict[FaultKind, tuple[str, ...]] = {
     FaultKind.DELAY: _MATCH + ("ms",),
     FaultKind.LATE: _MATCH + ("ms",),
     FaultKind.STRAY: _MATCH + ("bytes",),
+    FaultKind.ERRBIT: _MATCH + ("error",),
     FaultKind.LOST: _MATCH,
     FaultKind.SILENT: ("id", "after", "until"),
     FaultKind.HWERROR: ("id", "after", "error"),
@@ -297,6 +302,8 @@ class FaultEngine:
                         new.append(WireItem(it.delay, d[: max(0, len(d) - cut)]))
                     elif k in (FaultKind.DELAY, FaultKind.LATE):
                         new.append(WireItem(it.delay + a.spec.delay_ms / 1000.0, d))
+                    elif k is FaultKind.ERRBIT:
+                        new.append(WireItem(it.delay, with_error_bit(d, a.spec.error)))
                     elif k is FaultKind.STRAY:
                         junk = bytes(a.rng.randrange(256) for _ in range(a.spec.nbytes or 3))
                         new.append(WireItem(it.delay, junk + d))
@@ -316,3 +323,29 @@ class FaultEngine:
                     self._count(a)
                     out.append(a.spec)
         return out
+
+
+def with_error_bit(data: bytes, error: str) -> bytes:
+    """``data`` (a status packet, maybe more bytes after it) with ``error`` signalled in its status byte and
+    its CRC/checksum recomputed to pass. Dynamixel Protocol 2.0: the Status Packet's Error field has bit 7
+    "Alert" for any hardware error, the error itself is in Hardware Error Status(70) (ROBOTIS e-Manual,
+    "Protocol 2.0", Status Packet); Feetech: the status byte holds the error bits (scservo_sdk
+    ``getRxPacketError``, :data:`sim.tables.FEETECH_ERROR_BITS`), the checksum is
+    ``~(ID + LEN + ERR + PARAMS) & 0xFF`` (one byte). Anything else passes unchanged."""
+    from armctl.sim import protocol_dxl, protocol_feetech  # the frame layouts; imported late: they pull in sim.servos
+    from armctl.sim.tables import FEETECH_ERROR_BITS
+
+    if data.startswith(protocol_dxl.HEADER) and len(data) >= 11:
+        end = 7 + (data[5] | (data[6] << 8))
+        out = bytearray(data[:end])
+        out[8] |= protocol_dxl.ALERT
+        crc = protocol_dxl.crc16(out[:-2])
+        out[-2:] = bytes([crc & 0xFF, crc >> 8])
+        return bytes(out) + data[end:]
+    if data.startswith(protocol_feetech.HEADER) and len(data) >= 6:
+        end = 4 + data[3]
+        out = bytearray(data[:end])
+        out[4] |= 1 << FEETECH_ERROR_BITS[error]
+        out[-1] = protocol_feetech.checksum(out[2:-1])
+        return bytes(out) + data[end:]
+    return data
