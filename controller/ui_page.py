@@ -425,7 +425,7 @@ def _present(bus: Any, tries: int = 5) -> np.ndarray:
 
     Not ``read_positions`` between moves: on a Feetech bus, after the stale-reply guard has refused
     a reply, its retry can ask no servo at all and fail with "Protocol does not support this
-    function" (drivers/serialbus.py ``_sync_read``)."""
+    function" (drivers/transactions.py ``_sync_read``)."""
     for _ in range(tries):
         s = bus.sample(0.05)
         q = np.asarray(s.state.positions, dtype=float)

@@ -278,15 +278,6 @@ class ServoBus(abc.ABC):
                 "torque stays off; move it inside its range by hand, or widen the calibrated limits"
             )
 
-    @contextlib.contextmanager
-    def torque_disabled(self) -> Iterator["ServoBus"]:
-        """Torque off inside the block; always restored (goal = present) afterwards."""
-        self.torque(False)
-        try:
-            yield self
-        finally:
-            self.torque(True)
-
     def sample(self, budget: float) -> Sample:
         """One bounded read of the state for a control tick: what arrives valid within ``budget`` [s].
 

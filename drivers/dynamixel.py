@@ -15,7 +15,7 @@ servos whose torque is off, Operating Mode is set to position (3) and,
 optionally, Return Delay Time to 0; Profile Velocity/Acceleration come from
 the per-joint limits when given.
 
-SDK quirks guarded here (see also drivers/serialbus.py):
+SDK quirks guarded here (see also drivers/transactions.py):
 
 - a CRC-valid status packet shorter than asked is returned by the SDK as
   COMM_SUCCESS with garbage data: every reply's LEN is checked against the
@@ -24,7 +24,8 @@ SDK quirks guarded here (see also drivers/serialbus.py):
   so bit 7 (alert) is seen, Hardware Error Status is read and a ServoFault
   names the servo and its error words ("overload", "overheating", ...);
 - ``broadcastPing`` keeps one entry per id (a dict), hiding duplicates: the
-  broadcast reply stream is parsed here instead. Duplicate ids are detected
+  broadcast reply stream is parsed by the packet layer's scanner instead
+  (:meth:`drivers.packets.PacketLayer.ping_frames`). Duplicate ids are detected
   when the same id replies twice (a bus or emulator that serialises both
   replies), or as corrupt frames when two servos answer at once (real wiring
   garbles both): an id with only corrupt replies is reported as a likely

@@ -11,7 +11,7 @@ Signed registers are sign-magnitude (bit 15 for positions and speeds, bit 11
 for the homing offset, bit 10 for the load); EEPROM writes are wrapped in
 Lock = 0 ... Lock = 1.
 
-SDK 1.0 quirks guarded here (see also drivers/serialbus.py):
+SDK 1.0 quirks guarded here (see also drivers/transactions.py):
 
 - the byte order is a module-global set by the last ``PacketHandler``
   created (STS and SCS buses in one process would corrupt each other): no SDK
@@ -33,7 +33,7 @@ Feetech motors using Protocol 1. Use 'Read' sequentially instead."; the
 SCS0009 answers no instruction 0x82), so they are read one by one.
 
 Late replies: a Feetech reply carries no time stamp, only its id and its data
-length; the serial layer's watch for late replies (drivers/serialbus.py)
+length; the serial layer's watch for late replies (drivers/transactions.py)
 marks a servo that answered twice as suspect.
 
 Duplicate ids: a broadcast ping lists every status packet; the same id twice,

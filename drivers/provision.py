@@ -36,7 +36,15 @@ from armctl.drivers.base import ServoBus
 from armctl.drivers.errors import ArmError, CommError, ConfigError
 from armctl.drivers.link import Link
 from armctl.drivers.packets import INST_PING, DynamixelPackets, Vendor
-from armctl.drivers.tables import DYNAMIXEL_BAUD, FEETECH_BAUD, FEETECH_MODELS, Reg, model_key_by_number
+from armctl.drivers.tables import (
+    DYNAMIXEL_BAUD,
+    DYNAMIXEL_MODELS,
+    FEETECH_BAUD,
+    FEETECH_MODELS,
+    Reg,
+    Register,
+    model_key_by_number,
+)
 
 VENDORS: tuple[Vendor, ...] = ("dynamixel", "feetech")
 
@@ -48,13 +56,7 @@ DEFAULT_BAUDS: dict[Vendor, tuple[int, ...]] = {
 }
 BAUD_VALUES: dict[Vendor, dict[int, int]] = {"dynamixel": dict(DYNAMIXEL_BAUD), "feetech": dict(FEETECH_BAUD)}
 
-# Control-table addresses used before the model is known (the same on every model of a vendor).
-_FEETECH_FIRMWARE = (0, 2)  # major, minor
-_FEETECH_MODEL = (3, 2)
-_ADDR = {
-    "dynamixel": {"id": 7, "baud": 8, "torque": 64},
-    "feetech": {"id": 5, "baud": 6, "torque": 40, "lock_sts": 55, "lock_scs": 48},
-}
+_FEETECH_FIRMWARE_BYTES = 2  # Firmware major at its address, minor after it (STS/SCS memory tables)
 
 
 class ProvisionError(ArmError):
@@ -124,7 +126,8 @@ def _dxl_found(link: Link, servo_id: int, params: bytes) -> FoundServo | None:
 def _feetech_identify(link: Link, servo_id: int) -> FoundServo:
     """Model number (little-endian on STS, big-endian on SCS: whichever is a known model) and firmware."""
     assert link.baud is not None
-    raw = link.read(servo_id, *_FEETECH_MODEL)
+    number_reg = _register("feetech", Reg.MODEL_NUMBER)
+    raw = link.read(servo_id, number_reg.address, number_reg.size)
     le, be = raw[0] | (raw[1] << 8), (raw[0] << 8) | raw[1]
     sts = {m.model_number: k for k, m in FEETECH_MODELS.items() if not m.big_endian}
     scs = {m.model_number: k for k, m in FEETECH_MODELS.items() if m.big_endian}
@@ -135,11 +138,21 @@ def _feetech_identify(link: Link, servo_id: int) -> FoundServo:
     else:
         number, key, protocol = le, None, "sts"
     try:
-        fw = link.read(servo_id, *_FEETECH_FIRMWARE)
+        fw = link.read(servo_id, _register("feetech", Reg.FIRMWARE).address, _FEETECH_FIRMWARE_BYTES)
         firmware: str | None = f"{fw[0]}.{fw[1]}"
     except CommError:
         firmware = None
     return FoundServo("feetech", servo_id, link.baud, number, key, firmware, protocol)
+
+
+def _register(vendor: Vendor, reg: Reg, protocol: str | None = None) -> Register:
+    """``reg`` as every model of ``vendor`` has it (Feetech: of the ``protocol`` series, "sts" or "scs",
+    if given): what can be used before the servo's model is known."""
+    table = DYNAMIXEL_MODELS if vendor == "dynamixel" else FEETECH_MODELS
+    regs = {m.reg(reg) for m in table.values() if protocol is None or m.big_endian == (protocol == "scs")}
+    if len(regs) != 1:
+        raise ConfigError(f"{vendor} servo models disagree on {reg.value}: {sorted(r.address for r in regs)}")
+    return regs.pop()
 
 
 def _open(port: str, vendor: Vendor) -> Link:
@@ -342,25 +355,26 @@ def setup_servo(
     baud = before.baud if new_baud is None else int(new_baud)
     if before.id == new_id and before.baud == baud:
         return SetupResult(before, before, False, time.monotonic() - t0)
-    addr = _ADDR[v]
-    lock = addr["lock_scs"] if before.protocol == "scs" else addr.get("lock_sts")
+    def addr(reg: Reg) -> int:
+        return _register(v, reg, before.protocol).address
+
     with _open(port, v) as link:
         link.set_baud(before.baud)
-        link.write(before.id, addr["torque"], [0], what="torque enable")
+        link.write(before.id, addr(Reg.TORQUE_ENABLE), [0], what="torque enable")
         if v == "feetech":
-            link.write(before.id, lock, [0], what="lock")  # type: ignore[arg-type]
+            link.write(before.id, addr(Reg.LOCK), [0], what="lock")
         sid = before.id
         if new_id != sid:
-            link.write(sid, addr["id"], [int(new_id)], what="id")
+            link.write(sid, addr(Reg.ID), [int(new_id)], what="id")
             sid = int(new_id)
         if baud != before.baud:
             try:
-                link.write(sid, addr["baud"], [BAUD_VALUES[v][baud]], what="baud rate", retry=False)
+                link.write(sid, addr(Reg.BAUD_RATE), [BAUD_VALUES[v][baud]], what="baud rate", retry=False)
             except CommError:
                 pass  # the acknowledgement may already come at the new rate: the ping below tells
             link.set_baud(baud)
         if v == "feetech":
-            link.write(sid, lock, [1], what="lock")  # type: ignore[arg-type]
+            link.write(sid, addr(Reg.LOCK), [1], what="lock")
         after = None
         for k in range(5):
             after = _ping(link, sid, slow=k > 0)

@@ -224,13 +224,14 @@ def test_torque_off_and_on_without_a_jump(rig: Rig) -> None:
         bus.torque(True)
         time.sleep(0.1)
         held = rig.q()
-        with bus.torque_disabled():
-            assert not any(rig.truth()["torque_enabled"])
-            rig.set_load("shoulder_pan", 0.4)  # push the free joint away from where it was held
-            rig.wait(lambda t: abs(t["q"][pan] - held[pan]) > 0.25, timeout=5.0)
-            rig.set_load("shoulder_pan", 0.0)
-            time.sleep(0.3)
-            at_enable = rig.q()
+        bus.torque(False)
+        assert not any(rig.truth()["torque_enabled"])
+        rig.set_load("shoulder_pan", 0.4)  # push the free joint away from where it was held
+        rig.wait(lambda t: abs(t["q"][pan] - held[pan]) > 0.25, timeout=5.0)
+        rig.set_load("shoulder_pan", 0.0)
+        time.sleep(0.3)
+        at_enable = rig.q()
+        bus.torque(True)  # goal = present first
         # torque is back on and the arm holds where it was, not where it was before
         assert all(rig.truth()["torque_enabled"])
         time.sleep(0.4)

@@ -6,7 +6,7 @@
   line, and a quiet line drains.
 - The servo-side handlers get random instructions for real control tables:
   every reply is a valid status frame from a servo on the bus.
-- The drivers' reply validation (``drivers/serialbus.py`` over the official
+- The drivers' reply validation (``drivers/transactions.py`` over the official
   SDKs' framing) reads random status streams through a fake port: it
   returns exactly the replies asked for -- each one a valid frame of that id
   and length found on the line -- or raises CommError; never anything else.
