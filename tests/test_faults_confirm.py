@@ -21,8 +21,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from clihelp import TipFK, run_armctl
-from simbus import start_bus
+from armctl.sim.launch import start_bus
+from benchmarks.armctl_cli import TipFK, run_armctl
 
 FAR = {"so101": ("0.25", "0.1", "0.1"), "koch": ("0.15", "0.05", "0.05")}  # 2-3 s at --speed 0.3
 
