@@ -25,6 +25,7 @@ block do not see each other (no collision check between them).
 from __future__ import annotations
 
 import dataclasses
+import sys
 import threading
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
@@ -33,6 +34,12 @@ import numpy as np
 
 if TYPE_CHECKING:
     from armctl.controller.session import MoveResult, Session
+
+
+# While several control loops share the interpreter, its lock changes hands this often [s] (Python's
+# default is 5 ms): a loop whose servo reply has arrived waits at most this long for another loop's
+# computing, not a fraction of its 10 ms period.
+SWITCH_INTERVAL_S = 0.0005
 
 
 @dataclass
@@ -107,16 +114,21 @@ def run(moves: list[_Move]) -> list["MoveResult"]:
 
     threads = [threading.Thread(target=drive, args=(k,), name=f"armctl-together-{k}", daemon=True)
                for k in range(len(moves))]
-    for t in threads:
-        t.start()
-    interrupted = False
-    for t in threads:
-        while t.is_alive():
-            try:
-                t.join(timeout=0.1)
-            except KeyboardInterrupt:  # the loops run in threads: Ctrl-C arrives here
-                interrupted = True
-                stop.set()
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(SWITCH_INTERVAL_S)
+    try:
+        for t in threads:
+            t.start()
+        interrupted = False
+        for t in threads:
+            while t.is_alive():
+                try:
+                    t.join(timeout=0.1)
+                except KeyboardInterrupt:  # the loops run in threads: Ctrl-C arrives here
+                    interrupted = True
+                    stop.set()
+    finally:
+        sys.setswitchinterval(switch)
     first = next((e for e in errors if e is not None), None)
     if first is not None:
         raise first
