@@ -257,15 +257,15 @@ def loop_cell(bus: SerialServoBus, limits: JointLimits, rate_hz: float | None, s
         # the cell ends with the trajectory. Flat out keeps the wire-limited period for the loop's
         # windows (as a loop set up for the wire would) but never sleeps.
         report = run(bus, traj, rate_hz=wire_hz if flat else rate_hz, settle_timeout=0.0, status_every=None,
-                     on_tick=on_tick, sleep=(lambda _dt: None) if flat else time.sleep)
+                     on_cycle=on_tick, sleep=(lambda _dt: None) if flat else time.sleep)
     except ArmError as e:
         cell.error = f"{type(e).__name__}: {e}"
         report = getattr(e, "report", None)
     meter.stop()
-    if report is not None and report.ticks:
+    if report is not None and report.cycles:
         # history.times: when each tick woke; the meter ran over every tick after the first.
         cell.fill(report.history.times, meter, wire_hz)
-        cell.ticks = report.ticks
+        cell.ticks = report.cycles
         cell.overruns = None if flat else report.overruns
     cell.retries = bus.stats.retries - retries0
     return cell

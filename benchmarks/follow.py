@@ -193,7 +193,7 @@ def run_in_process(arm: str, args: argparse.Namespace) -> dict[str, Any]:
             t_start = time.monotonic()
             result = session.stream(circle())
     to_target, to_path = tracking_errors(samples, t_start, centre, radius=radius, turn=turn)
-    return {"arm": arm, "exit_code": 0, "error": None, "overruns": result.overruns, "ticks": result.ticks,
+    return {"arm": arm, "exit_code": 0, "error": None, "overruns": result.overruns, "cycles": result.cycles,
             "latency_ms": _stats([]), "tracking_to_target_mm": _stats(to_target), "tracking_to_circle_mm": _stats(to_path)}
 
 
@@ -236,7 +236,7 @@ def run_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
                 proc.kill()
     to_target, to_path = tracking_errors(samples, t0, centre, radius=args.radius, turn=args.turn)
     return {"arm": arm, "exit_code": proc.returncode, "error": error, "overruns": report.get("overruns"),
-            "ticks": report.get("ticks"), "latency_ms": _stats(lat), "tracking_to_target_mm": _stats(to_target),
+            "cycles": report.get("cycles"), "latency_ms": _stats(lat), "tracking_to_target_mm": _stats(to_target),
             "tracking_to_circle_mm": _stats(to_path)}
 
 
@@ -253,12 +253,12 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     results = [(run_in_process if args.in_process else run_arm)(arm, args) for arm in args.arms]
     print("| arm | exit | latency median / p95 / max [ms] | to the target median / p95 [mm] | to the circle median / p95 [mm] "
-          "| overruns / ticks | samples |")
+          "| overruns / cycles | samples |")
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for r in results:
         lat, tt, tp = r["latency_ms"], r["tracking_to_target_mm"], r["tracking_to_circle_mm"]
         print(f"| {r['arm']} | {r['exit_code']} | {lat['median']:.1f} / {lat['p95']:.1f} / {lat['max']:.1f} | "
-              f"{tt['median']:.1f} / {tt['p95']:.1f} | {tp['median']:.2f} / {tp['p95']:.2f} | {r['overruns']} / {r['ticks']} |"
+              f"{tt['median']:.1f} / {tt['p95']:.1f} | {tp['median']:.2f} / {tp['p95']:.2f} | {r['overruns']} / {r['cycles']} |"
               f" n = {lat['n']} lines, {tt['n']} tip samples")
     for r in results:
         if r["error"]:

@@ -24,6 +24,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from armctl.controller import checks, ik, loop, trajectory
+from armctl.controller.loop_types import Cycle, MoveReport
 from armctl.controller.config import (
     SERVO_MODELS,
     SERVO_STIFFNESS,
@@ -269,7 +270,7 @@ class Arm:
         within ``_IK_TIMEOUT``: warm, one solution from the seed itself, with no restarts and no
         time budget (a restart could land on another branch, which the arm would swing over to);
         budget [s], the first solution found within that time in all, restarts drawn from ``rng``
-        (a search a tick at a time, each tick carrying on with the same generator).
+        (a search a cycle at a time, each cycle carrying on with the same generator).
 
         Without orientation, the arm's default mode: "axis" points the tool
         axis along the arm's approach direction turned towards the target's
@@ -514,7 +515,7 @@ class Arm:
         )
         return float(res.position_error)
 
-    def shortfall(self, report: loop.MoveReport) -> str:
+    def shortfall(self, report: MoveReport) -> str:
         """Why a move ended short of its goal, from its report: the chain's joints whose last
         goal sent was clipped onto a limit, and those whose settle trim ended at its maximum
         (a servo too weak for the load); "" when the report shows neither."""
@@ -551,13 +552,13 @@ class Arm:
         plan_or_trajectory: "Plan | trajectory.JointTrajectory",
         *,
         rate_hz: float = 100.0,
-        on_tick: Callable[[loop.Tick], None] | None = None,
+        on_cycle: Callable[[Cycle], None] | None = None,
         stop_event: threading.Event | None = None,
-    ) -> loop.MoveReport:
+    ) -> MoveReport:
         """Stream a planned trajectory to an open bus (torque on; it must start at the present pose).
 
         The settle judges the tip (``loop.run``'s ``tip_distance``): it trims until the tip, by
-        FK of the measured positions, is within ``loop.TIP_TOLERANCE`` of the goal's.
+        FK of the measured positions, is within ``loop_cycle.TIP_TOLERANCE`` of the goal's.
         """
         traj = plan_or_trajectory.trajectory if isinstance(plan_or_trajectory, Plan) else plan_or_trajectory
         tip_distance = None
@@ -571,7 +572,7 @@ class Arm:
             bus,
             traj,
             rate_hz=rate_hz,
-            on_tick=on_tick,
+            on_cycle=on_cycle,
             stop_event=stop_event,
             goal_offset=self.sag_offset,
             tip_distance=tip_distance,

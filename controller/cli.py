@@ -284,7 +284,7 @@ def cmd_move(args: argparse.Namespace, out: _Out) -> int:
             f"{arm.config.name}: moving to {_vec(target.position)} m ({plan.mode}"
             f"{', straight line' if args.linear else ''}), {plan.trajectory.duration:.2f} s"
         )
-        report = arm.execute(bus, plan, rate_hz=rate, on_tick=on_tick, stop_event=_sigint_event())
+        report = arm.execute(bus, plan, rate_hz=rate, on_cycle=on_tick, stop_event=_sigint_event())
         out.end_progress()
         time.sleep(0.05)
         q_end = bus.read_positions()
@@ -302,7 +302,7 @@ def cmd_move(args: argparse.Namespace, out: _Out) -> int:
         tip=tip[:3, 3],
         joints=dict(zip(arm.joint_names, q_end.tolist())),
         duration=report.duration,
-        ticks=report.ticks,
+        ticks=report.cycles,
         overruns=report.overruns,
         retries=report.retries,
     )
@@ -315,7 +315,7 @@ def cmd_move(args: argparse.Namespace, out: _Out) -> int:
         return out.finish(EXIT_NOT_REACHED, "interrupted: the arm was stopped smoothly and holds where it is")
     out.say(
         f"done in {report.duration:.2f} s: tip at {_vec(tip[:3, 3])} m, error {err * 1000:.2f} mm"
-        f" ({report.ticks} ticks, {report.overruns} overruns, {report.retries} retries)"
+        f" ({report.cycles} ticks, {report.overruns} overruns, {report.retries} retries)"
     )
     if err >= args.tolerance:
         return out.finish(EXIT_NOT_REACHED, "; ".join(filter(None, [f"target not reached: tip error {err * 1000:.2f} mm (tolerance {args.tolerance * 1000:.1f} mm)", arm.shortfall(report)])))

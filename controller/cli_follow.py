@@ -77,7 +77,7 @@ def cmd_follow(args: argparse.Namespace, out: _Out) -> int:
         tip=tip,
         joints=dict(zip(arm.joint_names, q_end.tolist())),
         duration=move.duration,
-        ticks=move.ticks,
+        ticks=move.cycles,
         overruns=move.overruns,
         retries=move.retries,
     )
@@ -88,7 +88,7 @@ def cmd_follow(args: argparse.Namespace, out: _Out) -> int:
         return EXIT_OK
     out.say(
         f"done in {move.duration:.2f} s: {report.targets} targets, tip at {_vec(tip)} m, error {err * 1000:.2f} mm "
-        f"from the last ({move.ticks} ticks, {move.overruns} overruns, {move.retries} retries)"
+        f"from the last ({move.cycles} ticks, {move.overruns} overruns, {move.retries} retries)"
     )
     if err >= args.tolerance:
         why = f"last target {_vec(last.position)} m not reached: tip error {err * 1000:.2f} mm (tolerance " \

@@ -152,7 +152,7 @@ def _joint_move(args: argparse.Namespace, out: _Out, arm, goal: np.ndarray, labe
                 d = float(np.linalg.norm(arm.tip_pose(t.measured)[:3, 3] - goal_tip))
                 out.progress(f"  {t.elapsed:5.2f} s  {t.phase:8s} distance {d * 1000:7.1f} mm")
 
-        report = arm.execute(bus, traj, rate_hz=rate, on_tick=on_tick, stop_event=_sigint_event())
+        report = arm.execute(bus, traj, rate_hz=rate, on_cycle=on_tick, stop_event=_sigint_event())
         out.end_progress()
         q_end = bus.read_positions()
         if shown is not None:
@@ -172,7 +172,7 @@ def _joint_move(args: argparse.Namespace, out: _Out, arm, goal: np.ndarray, labe
         joints=dict(zip(arm.joint_names, q_end.tolist())),
         final_joint_error=report.final_joint_error,
         duration=report.duration,
-        ticks=report.ticks,
+        ticks=report.cycles,
         overruns=report.overruns,
         retries=report.retries,
     )
@@ -186,7 +186,7 @@ def _joint_move(args: argparse.Namespace, out: _Out, arm, goal: np.ndarray, labe
         return out.finish(EXIT_NOT_REACHED, "interrupted: the arm was stopped smoothly and holds where it is")
     where = f"tip at {_vec(tip)} m, {err * 1000:.2f} mm from the goal's" if err is not None else \
         f"joints {math.degrees(report.final_joint_error):.2f} deg from the goal"
-    out.say(f"done in {report.duration:.2f} s: {where} ({report.ticks} ticks, {report.overruns} overruns, "
+    out.say(f"done in {report.duration:.2f} s: {where} ({report.cycles} ticks, {report.overruns} overruns, "
             f"{report.retries} retries)")
     if not report.reached:
         return out.finish(EXIT_NOT_REACHED, "; ".join(filter(None, [f"{label} not reached", arm.shortfall(report)])))

@@ -8,8 +8,8 @@ The targets (tip positions [m] in the world frame, optionally an orientation as 
 takes it) come from an iterable read in a thread of its own, so a camera pipeline or a pipe on
 stdin can take its time. The control loop (``controller.loop.run_online``, with every check of a
 move: tracking, servo status, missed samples, the step limit, goals inside the limits) asks the
-``Follower`` for the wanted joint positions each tick. The follower takes the newest target that
-has arrived (one a tick; one that a newer one overtook before the next tick is dropped: a stream
+``Follower`` for the wanted joint positions each cycle. The follower takes the newest target that
+has arrived (one a cycle; one that a newer one overtook before the next cycle is dropped: a stream
 wants where the target is now), solves IK for it warm-started from the commanded pose
 (``Arm.solve(..., warm=True)``: the limits shrunk by a margin first, no random restarts, so the
 arm stays on its branch) and checks the goal (collisions, holding torque: ``controller.checks``
@@ -18,8 +18,8 @@ acceleration) with Ruckig, time-optimal within each joint's velocity, accelerati
 limits, to the new goal at rest. Nothing ever jumps: a new target bends the motion under way.
 
 A target IK cannot reach from the present branch is searched for with restarts, a slice at
-every other tick (``SEARCH_SHARE`` of a period each, ``SEARCH_SLICES`` slices; the arm keeps
-heading where it was meanwhile, and the ticks between slices let the loop catch up; a worker
+every other cycle (``SEARCH_SHARE`` of a period each, ``SEARCH_SLICES`` slices; the arm keeps
+heading where it was meanwhile, and the cycles between slices let the loop catch up; a worker
 thread would starve the loop's bus reads of Python's lock). If no solution turns up, the arm heads for the closest reachable
 point found and the target is reported (``Held``); a goal that collides or needs more holding
 torque than the servos have is refused and the arm keeps heading where it was.
@@ -43,6 +43,7 @@ import numpy as np
 import ruckig
 
 from armctl.controller import ik, loop
+from armctl.controller.loop_types import Cycle, MoveReport
 from armctl.controller.arm import Arm, RefusedError, Target
 from armctl.drivers.base import ServoBus
 
@@ -59,7 +60,7 @@ JERK_TIME = 0.1
 VELOCITY_SHARE = 0.6
 # The search for a target not reachable from the present branch: slices of this share of a period
 # (each IK mode and limit set tries at least one descent from the seed: a slice can take a period),
-# at every other tick, this many (a move's IK searches 0.25 s at once; these search some 0.1 s in
+# at every other cycle, this many (a move's IK searches 0.25 s at once; these search some 0.1 s in
 # all, enough for the seeds nearest the target and some random ones: most answers come from the first).
 SEARCH_SHARE = 0.3
 SEARCH_SLICES = 10
@@ -94,7 +95,7 @@ class FollowReport:
     held: tuple[Held, ...]
     last: Target | None
     goal: np.ndarray
-    move: loop.MoveReport
+    move: MoveReport
 
 
 def parse_target(item: object, *, orientation_tolerance: float | None = None) -> Target:
@@ -176,7 +177,7 @@ class _Inbox:
 
 
 class Follower:
-    """``loop.OnlineSource`` that follows the targets of an ``_Inbox``; see the module docstring.
+    """``loop_types.OnlineSource`` that follows the targets of an ``_Inbox``; see the module docstring.
 
     on_held(Held) is called (from the loop's thread) for each target not followed as asked;
     on_goal(number, arrival [monotonic s]) when a target's goal has been planned to.
@@ -202,7 +203,7 @@ class Follower:
         self._state = (np.zeros(n), np.zeros(n), np.zeros(n))  # position, velocity, acceleration at _t
         self._t = 0.0
         self._search: _Search | None = None
-        self._rng = np.random.default_rng(0)  # the search's restarts, carried on from tick to tick
+        self._rng = np.random.default_rng(0)  # the search's restarts, carried on from cycle to cycle
         self.followed = 0
         self.held: list[Held] = []
 
@@ -256,7 +257,7 @@ class Follower:
 
     # ------------------------------------------------------------ targets
     def _take_target(self, t: float) -> None:
-        """One IK a tick: for the newest target that has arrived (warm, from the commanded pose), else a
+        """One IK a cycle: for the newest target that has arrived (warm, from the commanded pose), else a
         slice of the search for one not reachable from there."""
         newest = self.inbox.take()
         if newest is not None:  # a newer target overtakes one being searched for
@@ -271,14 +272,14 @@ class Follower:
         s = self._search
         if s is None:
             return
-        s.ticks += 1
-        if s.ticks % 2:
-            return  # a tick for the loop to catch up
+        s.cycles += 1
+        if s.cycles % 2:
+            return  # a cycle for the loop to catch up
         result, mode = self.arm.solve(s.target, self.arm.chain_q(self._state[0]), budget=SEARCH_SHARE * self.period,
                                       rng=self._rng)
         if result.position_error < s.best.position_error or result.success:
             s.best, s.mode = result, mode
-        if result.success or s.ticks >= 2 * SEARCH_SLICES:
+        if result.success or s.cycles >= 2 * SEARCH_SLICES:
             self._search = None
             self._apply(s.number, s.target, s.arrived, s.best, s.mode)
 
@@ -321,7 +322,7 @@ def follow(
     what: str = "target",
     on_held: Callable[[Held], None] | None = None,
     on_goal: Callable[[int, float], None] | None = None,
-    on_tick: Callable[[loop.Tick], None] | None = None,
+    on_cycle: Callable[[Cycle], None] | None = None,
     stop_event: threading.Event | None = None,
 ) -> FollowReport:
     """Follow ``targets`` on an open bus (torque on) until they end, then settle on the last goal.
@@ -337,13 +338,13 @@ def follow(
     inbox = _Inbox(targets, parse or parse_target, what=what, on_error=stop.set)
     follower = Follower(arm, inbox, period=1.0 / rate_hz, on_held=on_held, on_goal=on_goal)
     q = bus.read_positions()
-    arm.solve(Target(arm.tip_pose(q)[:3, 3]), arm.chain_q(q), warm=True)  # the first solve builds caches: not in a tick
+    arm.solve(Target(arm.tip_pose(q)[:3, 3]), arm.chain_q(q), warm=True)  # the first solve builds caches: not in a cycle
 
     def tip_distance(q: np.ndarray) -> float:
         return float(np.linalg.norm(arm.tip_pose(q)[:3, 3] - arm.tip_pose(follower.goal)[:3, 3]))
 
     report = loop.run_online(bus, follower, rate_hz=rate_hz, goal_offset=arm.sag_offset, tip_distance=tip_distance,
-                             on_tick=on_tick, stop_event=stop, keep_held=arm.off_chain)
+                             on_cycle=on_cycle, stop_event=stop, keep_held=arm.off_chain)
     if inbox.error is not None:
         raise inbox.error
     return FollowReport(inbox.count, follower.followed, tuple(follower.held), inbox.last, follower.goal.copy(), report)
@@ -352,14 +353,14 @@ def follow(
 @dataclass
 class _Search:
     """A target being searched for: its number, arrival [monotonic s], the best IK answer so far and its
-    mode, and the ticks spent."""
+    mode, and the cycles spent."""
 
     number: int
     target: Target
     arrived: float
     best: ik.IKResult
     mode: str
-    ticks: int = 0
+    cycles: int = 0
 
 
 def _fmt(v: np.ndarray) -> str:

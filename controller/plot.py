@@ -26,7 +26,7 @@ from armctl.drivers.errors import ConfigError
 
 if TYPE_CHECKING:
     from armctl.controller.arm import Arm
-    from armctl.controller.loop import MoveReport
+    from armctl.controller.loop_types import MoveReport
 
 INSTALL_HINT = "pip install 'armctl[plot]'"
 

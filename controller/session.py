@@ -75,14 +75,14 @@ class Where:
 class MoveResult:
     """One finished move: reached (settled, the tip within tolerance of the goal's); tip p_WE [m] and
     tip_error [m] from the goal's tip (NaN without a driven chain); joints [rad or m] measured at the
-    end; duration [s]; ticks / overruns / retries of the control loop."""
+    end; duration [s]; cycles / overruns / retries of the control loop."""
 
     reached: bool
     tip: np.ndarray | None
     tip_error: float
     joints: Mapping[str, float]
     duration: float
-    ticks: int
+    cycles: int
     overruns: int
     retries: int
 
@@ -255,7 +255,7 @@ class Session:
         move = report.move
         reached = move.reached and not move.interrupted and (last is None or err < self.tolerance)
         result = StreamResult(reached, tip, err, MappingProxyType(dict(zip(self.arm.joint_names, map(float, q)))),
-                              move.duration, move.ticks, move.overruns, move.retries, report.targets, report.held)
+                              move.duration, move.cycles, move.overruns, move.retries, report.targets, report.held)
         if move.interrupted:
             raise KeyboardInterrupt("the arm was stopped smoothly and holds where it is")
         if not reached:
@@ -299,7 +299,7 @@ class Session:
         err = math.nan if tip is None else float(np.linalg.norm(tip - goal_tip))
         reached = report.reached and not report.interrupted and (tip is None or err < self.tolerance)
         result = MoveResult(reached, tip, err, MappingProxyType(dict(zip(self.arm.joint_names, map(float, q)))),
-                            report.duration, report.ticks, report.overruns, report.retries)
+                            report.duration, report.cycles, report.overruns, report.retries)
         if report.interrupted:  # Ctrl-C: the loop has brought the arm to a smooth stop; the script ends as usual
             raise KeyboardInterrupt("the arm was stopped smoothly and holds where it is")
         if not reached:

@@ -462,7 +462,7 @@ def _move(page: Page, bus: Any, arm: "Arm", rate: float, quit: threading.Event, 
         page.show_present(t.measured)
 
     try:
-        report = arm.execute(bus, traj, rate_hz=rate, on_tick=on_tick, stop_event=_Either(quit, page.stop))  # type: ignore[arg-type]
+        report = arm.execute(bus, traj, rate_hz=rate, on_cycle=on_tick, stop_event=_Either(quit, page.stop))  # type: ignore[arg-type]
     finally:
         page.moving = False
     time.sleep(0.05)

@@ -29,7 +29,7 @@ import pytest
 from clihelp import TipFK, popen_armctl, run_armctl
 from armctl.controller import connect
 from armctl.controller.config import RATE_HZ_DEFAULT, SERVO_MODELS, load_arm
-from armctl.controller.loop import STALL_STEPS
+from armctl.controller.loop_cycle import STALL_STEPS
 from simbus import BusHandle, start_bus
 
 # two reachable targets a few cm apart, and one out of reach (straight up, beyond the arm's length) [m]
@@ -52,7 +52,7 @@ def one_json_object(stdout: str) -> dict:
 
 def assert_no_goal_jumps(bus: BusHandle, arm: str) -> int:
     """No joint's goal on the wire ever jumps: consecutive goals differ by at most its velocity limit times
-    ``loop.STALL_STEPS`` control periods (the most the loop's plan clock advances in one tick: a late tick
+    ``loop_cycle.STALL_STEPS`` control periods (the most the loop's plan clock advances in one tick: a late tick
     commands where the arm should be by then), and over any 0.2 s its goals move at most the velocity limit
     times that time (plus a period: the bus stamps a goal when it reads it, and reads a late write and an
     on-time one in the same millisecond); each plus the rounding to whole encoder ticks. A jump onto a goal

@@ -154,7 +154,7 @@ def test_goals_on_the_wire_stay_inside_the_limits_and_within_max_step(scenario, 
                     outcome = type(e).__name__
                     handle.clear()
                     r = getattr(e, "report", None)
-                    if r is not None and r.ticks and not isinstance(e, CommError):  # the loop wrote a hold
+                    if r is not None and r.cycles and not isinstance(e, CommError):  # the loop wrote a hold
                         h = np.clip(r.final_positions + r.trim + arm.sag_offset(r.final_positions), bus.lower, bus.upper)
                         prev = r.history.commanded[-1]
                         hold = {s.id: (float(prev[i]), float(h[i])) for i, s in enumerate(arm.specs)}

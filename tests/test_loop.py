@@ -5,7 +5,7 @@ first-order tracking (time constant ``tau``) with a velocity limit, integrated
 in 1 ms steps on the simulated clock, 4096-tick encoders, and bus transactions
 that take time. Faults are physical too: a wall that blocks a joint, a servo
 that reports overload and drops torque, reads that go unanswered. Every
-assertion is about where the joints went, what was sent, and on which tick.
+assertion is about where the joints went, what was sent, and on which cycle.
 Tests against the MuJoCo-backed SimDriver are at the end.
 """
 
@@ -18,7 +18,9 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from armctl.controller.loop import STALL_STEPS, TIP_TOLERANCE, MoveReport, Tick, TrackingError, run
+from armctl.controller.loop import run
+from armctl.controller.loop_cycle import STALL_STEPS, TIP_TOLERANCE
+from armctl.controller.loop_types import Cycle, MoveReport, TrackingError
 from armctl.controller.trajectory import JointLimits, JointTrajectory, plan_joint_move
 from armctl.drivers.base import JointState, RetryPolicy, ServoBus, ServoSpec, ServoStatus
 from armctl.drivers.calibration import JointCalibration
@@ -182,12 +184,12 @@ def test_move_reaches_the_goal_and_streams_the_trajectory():
     assert report.final_joint_error < 0.01
     np.testing.assert_array_equal(bus.goal, Q1)  # the last goal sent is the goal, exactly
     h = report.history
-    assert h.times.shape == (report.ticks,) and h.commanded.shape == h.measured.shape == (report.ticks, 5)
-    # Every goal sent was the trajectory at the tick's time, inside the limits.
+    assert h.times.shape == (report.cycles,) and h.commanded.shape == h.measured.shape == (report.cycles, 5)
+    # Every goal sent was the trajectory at the cycle's time, inside the limits.
     np.testing.assert_allclose(h.commanded, traj.sample(h.times), atol=1e-12)
     assert np.all(h.commanded >= LOWER) and np.all(h.commanded <= UPPER)
     # 100 Hz for the trajectory, then a short settle.
-    assert traj.duration * 100 <= report.ticks <= traj.duration * 100 + 50
+    assert traj.duration * 100 <= report.cycles <= traj.duration * 100 + 50
     assert report.overruns == 0 and report.clipped_steps == 0 and report.retries == 0
     assert 0 < report.max_tracking_error < 0.05
 
@@ -196,30 +198,30 @@ def test_ticks_stay_on_the_grid_with_a_sleep_that_oversleeps():
     # sleep() wakes up to 4 ms late each time; deadlines must not drift by that.
     clock, bus, traj = setup(oversleep=0.004)
     report = go(clock, bus, traj)
-    offsets = report.history.times - np.arange(report.ticks) * 0.01
+    offsets = report.history.times - np.arange(report.cycles) * 0.01
     assert offsets.min() >= 0.0 and offsets.max() < 0.004 + 1e-9
     assert report.overruns == 0
 
 
 def test_a_tick_more_than_a_period_late_counts_as_an_overrun_and_the_grid_is_kept():
     clock, bus, traj = setup()
-    # The reads of ticks 19 and 59 take 25 ms and 45 ms (read 1 is the one before the move).
+    # The reads of cycles 19 and 59 take 25 ms and 45 ms (read 1 is the one before the move).
     bus.slow_reads = {21: 0.025, 61: 0.045}
     report = go(clock, bus, traj)
     assert report.overruns == 2 and report.reached
     t = report.history.times
     late = np.flatnonzero(np.diff(t) > 0.0101)
     assert late.tolist() == [19, 59]
-    # skipped grid points, never a burst of catch-up ticks, and back on the 10 ms grid
+    # skipped grid points, never a burst of catch-up cycles, and back on the 10 ms grid
     phase = np.mod(t + 0.0005, 0.01) - 0.0005
     assert np.all(np.abs(phase[late + 2]) < 1e-9)
     slots = np.floor(t / 0.01 + 1e-6)
-    assert np.all(np.diff(slots) >= 1)  # at most one tick per grid slot
+    assert np.all(np.diff(slots) >= 1)  # at most one cycle per grid slot
 
 
 def test_a_stall_of_the_host_delays_the_move_instead_of_jumping_it():
     """A read that takes 0.2 s (this process stalled on a loaded host): the goals that follow go on from
-    where the plan was, at most STALL_STEPS periods' worth of plan per tick, never a goal 0.2 s ahead
+    where the plan was, at most STALL_STEPS periods' worth of plan per cycle, never a goal 0.2 s ahead
     that the servos would rush to (the step limit alone would allow one here)."""
     clock, bus, traj = setup()
     bus.slow_reads = {41: 0.2}
@@ -245,9 +247,9 @@ def test_steps_larger_than_max_step_are_clipped_and_counted():
 
 def test_on_tick_sees_elapsed_time_and_distance_to_goal():
     clock, bus, traj = setup()
-    seen: list[Tick] = []
-    report = go(clock, bus, traj, on_tick=seen.append)
-    assert len(seen) == report.ticks
+    seen: list[Cycle] = []
+    report = go(clock, bus, traj, on_cycle=seen.append)
+    assert len(seen) == report.cycles
     assert [s.phase for s in seen[:3]] == ["move"] * 3 and seen[-1].phase == "settle"
     assert seen[0].distance == pytest.approx(np.abs(Q1 - Q0).max(), abs=1e-3)
     assert seen[-1].distance < 0.01
@@ -333,17 +335,17 @@ def test_a_dropped_reply_is_retried_and_counted():
 
 def test_a_servo_that_stops_answering_raises_comm_error_after_bounded_retries():
     clock, bus, traj = setup(retry=RetryPolicy(attempts=3, budget=1.0))
-    seen: list[Tick] = []
+    seen: list[Cycle] = []
 
-    def drop_at_half(tick: Tick) -> None:
-        seen.append(tick)
-        if tick.elapsed >= 0.5 and not bus.unanswered_reads:
+    def drop_at_half(cycle: Cycle) -> None:
+        seen.append(cycle)
+        if cycle.elapsed >= 0.5 and not bus.unanswered_reads:
             bus.unanswered_reads = 10**6
 
     with pytest.raises(CommError, match=r"sync read failed on servo 3 \(register Present_Position\) after 3 attempts") as info:
-        go(clock, bus, traj, on_tick=drop_at_half)
+        go(clock, bus, traj, on_cycle=drop_at_half)
     assert info.value.attempts == 3 and info.value.servo_id == 3
-    assert info.value.report.ticks == len(seen)
+    assert info.value.report.cycles == len(seen)
 
 
 # ---------------------------------------------------------------- stopping
@@ -351,7 +353,7 @@ def decel_checks(report: MoveReport, bus: KinematicBus, t_stop: float, stop_time
     assert report.interrupted and not report.reached
     h = report.history
     stop = h.times > t_stop
-    # The commanded speed ramps down to zero over the stop ticks, never up.
+    # The commanded speed ramps down to zero over the stop cycles, never up.
     speed = np.abs(np.diff(h.commanded, axis=0)).max(axis=1)
     ramp = speed[np.flatnonzero(stop)[0] - 1 :]
     assert np.all(np.diff(ramp) <= 1e-12) and ramp[-1] < 1e-9
@@ -381,11 +383,11 @@ def test_stop_event_stops_like_ctrl_c():
     clock, bus, traj = setup()
     stop = threading.Event()
 
-    def press_stop(tick: Tick) -> None:
-        if tick.elapsed >= 0.6:
+    def press_stop(cycle: Cycle) -> None:
+        if cycle.elapsed >= 0.6:
             stop.set()
 
-    report = go(clock, bus, traj, stop_event=stop, on_tick=press_stop, stop_time=0.3)
+    report = go(clock, bus, traj, stop_event=stop, on_cycle=press_stop, stop_time=0.3)
     decel_checks(report, bus, 0.6, 0.3)
 
 
@@ -585,7 +587,7 @@ def test_sim_line_with_gravity_feed_forward_stays_on_the_line(so101):
         measured_tips = np.array([tip(chain, q) for q in report.history.measured])
         deviations.append(_off_line(measured_tips, tip(chain, q0), target).max())
     # P-only servos drop by their sag when the loop takes over; the feed-forward keeps the line.
-    # (About 19 mm without and 1 mm with on an idle machine; ticks missed on a loaded one add some to both.)
+    # (About 19 mm without and 1 mm with on an idle machine; cycles missed on a loaded one add some to both.)
     assert deviations[0] > 0.01
     assert deviations[1] < 0.3 * deviations[0] and deviations[1] < 0.01
 
@@ -610,12 +612,12 @@ def test_sim_overload_mid_move_stops_naming_the_servo(so101):
         goal = so101_goal(so101, bus, np.array([0.2, 0.0, 0.15]))
         world = bus.world
 
-        def overload_elbow(tick: Tick) -> None:
-            if tick.elapsed >= 0.2 and not world.snapshot().errors[2]:
+        def overload_elbow(cycle: Cycle) -> None:
+            if cycle.elapsed >= 0.2 and not world.snapshot().errors[2]:
                 world.inject_error(2, "overload")
 
         with pytest.raises(ServoFault, match=r"servo 3 \(elbow_flex\)") as info:
-            sim_run(bus, plan_joint_move(bus.read_positions(), goal, limits), on_tick=overload_elbow)
+            sim_run(bus, plan_joint_move(bus.read_positions(), goal, limits), on_cycle=overload_elbow)
     assert info.value.servo_id == 3 and "overload" in info.value.errors
     assert 0.2 <= info.value.report.duration < 0.2 + 0.02
 
@@ -645,7 +647,7 @@ def test_sim_stop_event_halts_the_arm_mid_move(so101):
         q0 = bus.read_positions()
         traj = plan_joint_move(q0, goal, limits)
         report = sim_run(
-            bus, traj, stop_event=stop, stop_time=0.2, on_tick=lambda t: stop.set() if t.elapsed >= traj.duration / 3 else None
+            bus, traj, stop_event=stop, stop_time=0.2, on_cycle=lambda t: stop.set() if t.elapsed >= traj.duration / 3 else None
         )
         time.sleep(0.3 / SIM_SPEED)  # let the servos catch up with the last goal
         q_a = np.array(bus.world.snapshot().q)
