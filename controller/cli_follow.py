@@ -1,4 +1,4 @@
-"""The command ``armctl follow`` (its arguments are wired in ``controller.cli``).
+"""The command ``armctl follow``.
 
 One JSON target a line on stdin (``{"xyz": [0.2, 0, 0.15]}``, optionally ``"rpy"``, ``"quat"`` or
 ``"axis"`` as ``armctl move`` takes them); the arm follows them online (``controller.follow``). A
@@ -19,43 +19,49 @@ import time
 import numpy as np
 
 from armctl.controller import follow
-from armctl.controller.cli import (
+from armctl.controller.cli_common import (
     EXIT_NOT_REACHED,
     EXIT_OK,
-    _check_positive,
-    _load,
-    _open_bus,
-    _Out,
-    _rate,
-    _refuse_uncalibrated,
-    _sigint_event,
-    _vec,
-    _warn,
+    INTERRUPTED,
+    Out,
+    add_common,
+    add_rate,
+    add_real_time_factor,
+    arm_from,
+    check_positive,
+    loop_counts,
+    loop_data,
+    open_bus,
+    rate_from,
+    refuse_uncalibrated,
+    stop_event,
+    vec,
+    warn,
 )
 
 
-def cmd_follow(args: argparse.Namespace, out: _Out) -> int:
-    arm = _load(args)
-    rate = _rate(args, arm)
-    _check_positive("--tolerance", args.tolerance, "m")
+def cmd_follow(args: argparse.Namespace, out: Out) -> int:
+    arm = arm_from(args)
+    rate = rate_from(args, arm)
+    check_positive("--tolerance", args.tolerance, "m")
     arm.require_driven_chain()
     tolerance = arm.user.settings.orientation_tolerance
     held: list[follow.Held] = []
 
     def on_held(h: follow.Held) -> None:
         held.append(h)
-        _warn(h.message)
+        warn(h.message)
 
     def parse(line: object) -> object:
         return follow.parse_line(str(line), orientation_tolerance=tolerance)
 
-    with _open_bus(arm, args.port, out, speed=args.sim_speed) as bus:
-        _refuse_uncalibrated(arm, bus, bus.read_positions())
+    with open_bus(arm, args.port, out, real_time_factor=args.real_time_factor) as bus:
+        refuse_uncalibrated(arm, bus, bus.read_positions())
         bus.torque(True)
         out.say(f"{arm.config.name}: following the targets on stdin, one JSON object a line")
         try:
             report = follow.follow(arm, bus, iter(sys.stdin.readline, ""), rate_hz=rate, parse=parse, what="line",
-                                   on_held=on_held, stop_event=_sigint_event())
+                                   on_held=on_held, stop_event=stop_event())
         except ValueError as e:
             out.data.update(arm=arm.config.name, held=[_held_json(h) for h in held])
             raise ValueError(f"{e}: the arm stopped and holds where it is") from e
@@ -76,22 +82,20 @@ def cmd_follow(args: argparse.Namespace, out: _Out) -> int:
         tip_error=None if last is None else err,
         tip=tip,
         joints=dict(zip(arm.joint_names, q_end.tolist())),
-        duration=move.duration,
-        ticks=move.cycles,
-        overruns=move.overruns,
-        retries=move.retries,
+        rate_hz=rate,
+        **loop_data(move),
     )
     if move.interrupted:
-        return out.finish(EXIT_NOT_REACHED, "interrupted: the arm was stopped smoothly and holds where it is")
+        return out.finish(EXIT_NOT_REACHED, INTERRUPTED)
     if last is None:
         out.say("no target on stdin: the arm holds where it was")
         return EXIT_OK
     out.say(
-        f"done in {move.duration:.2f} s: {report.targets} targets, tip at {_vec(tip)} m, error {err * 1000:.2f} mm "
-        f"from the last ({move.cycles} ticks, {move.overruns} overruns, {move.retries} retries)"
+        f"done in {move.duration:.2f} s: {report.targets} targets, tip at {vec(tip)} m, error {err * 1000:.2f} mm "
+        f"from the last ({loop_counts(move)})"
     )
     if err >= args.tolerance:
-        why = f"last target {_vec(last.position)} m not reached: tip error {err * 1000:.2f} mm (tolerance " \
+        why = f"last target {vec(last.position)} m not reached: tip error {err * 1000:.2f} mm (tolerance " \
               f"{args.tolerance * 1000:.1f} mm)"
         if report.held and np.array_equal(report.held[-1].target, last.position):
             why += f"; {report.held[-1].message}"
@@ -102,3 +106,14 @@ def cmd_follow(args: argparse.Namespace, out: _Out) -> int:
 def _held_json(h: follow.Held) -> dict[str, object]:
     return {"line": h.number, "target": h.target, "reason": h.reason, "closest": h.closest,
             "distance": None if math.isnan(h.distance) else h.distance, "message": h.message}
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    """``follow``: targets streamed on stdin."""
+    p = sub.add_parser("follow", help="follow tip targets streamed on stdin, one JSON object a line ({\"xyz\": [X, Y, Z]})")
+    add_common(p)
+    add_rate(p)
+    p.add_argument("--tolerance", type=float, default=0.001,
+                   help="tip error from the last target counted as reached [m] (default 0.001)")
+    add_real_time_factor(p)
+    p.set_defaults(func=cmd_follow)

@@ -1,11 +1,11 @@
 """The commands ``armctl pose save|list|delete``, ``armctl go NAME`` and ``armctl move --joints |
---relative`` (their arguments are wired in ``controller.cli``).
+--relative`` (``controller.cli_motion`` hands ``move`` with those options here).
 
 A joint-space move (``go``, ``move --joints``) runs as ``armctl home`` does, with ``move``'s checks:
 the goal inside the calibrated limits, no collision at it or along the path, the holding torque
 within the servos' (``Arm.plan_joints``), all before torque goes on; then the same loop
-(``Arm.execute``) and a report of where the tip ended, measured. ``move --relative`` turns the
-offset into an absolute target from the present tip and hands it to ``move``.
+(``execute.plan_and_execute``) and a report of where the tip ended, measured. ``move --relative``
+turns the offset into an absolute target from the present tip, which ``move`` then moves to.
 """
 
 from __future__ import annotations
@@ -16,22 +16,31 @@ import math
 import numpy as np
 
 from armctl.controller import poses
-from armctl.controller.cli import (
+from armctl.controller.cli_common import (
     EXIT_NOT_REACHED,
     EXIT_OK,
-    _check_positive,
-    _check_speed,
-    _check_viewer,
-    _load,
-    _open_bus,
-    _Out,
-    _rate,
-    _refuse_uncalibrated,
-    _sigint_event,
-    _start_viewer,
-    _vec,
-    cmd_move,
+    INTERRUPTED,
+    Out,
+    Parser,
+    add_common,
+    add_rate,
+    add_speed,
+    arm_from,
+    check_plot_viewer,
+    check_positive,
+    loop_counts,
+    loop_data,
+    open_bus,
+    rate_from,
+    refuse_uncalibrated,
+    speed_from,
+    start_viewer,
+    stop_event,
+    vec,
 )
+from armctl.controller.execute import plan_and_execute
+from armctl.controller.loop_types import Cycle
+from armctl.controller.plot import plot_move
 from armctl.drivers.base import ExitPolicy
 
 
@@ -40,8 +49,8 @@ def _joints_text(arm, q: np.ndarray) -> str:
 
 
 # ------------------------------------------------------------------ pose
-def cmd_pose(args: argparse.Namespace, out: _Out) -> int:
-    arm = _load(args)
+def cmd_pose(args: argparse.Namespace, out: Out) -> int:
+    arm = arm_from(args)
     out.data.update(arm=arm.config.name, path=str(arm.user.path))
     if args.pose_command == "save":
         return _save(args, out, arm)
@@ -53,13 +62,13 @@ def cmd_pose(args: argparse.Namespace, out: _Out) -> int:
     return _list(out, arm)
 
 
-def _save(args: argparse.Namespace, out: _Out, arm) -> int:
+def _save(args: argparse.Namespace, out: Out, arm) -> int:
     poses.check_name(arm, args.name)  # before the bus opens
     port = args.port or arm.user.settings.port
     # only reads: the exit policy must leave the arm as it is (torque as it was)
-    with _open_bus(arm, port, out, exit_policy=ExitPolicy.HOLD) as bus:
+    with open_bus(arm, port, out, exit_policy=ExitPolicy.HOLD) as bus:
         q = bus.read_positions()
-        _refuse_uncalibrated(arm, bus, q)
+        refuse_uncalibrated(arm, bus, q)
         s = poses.save(arm, args.name, q, bus.limit_margin)
     where = "" if port else f" (the simulation's start pose, the {arm.config.home} keyframe: without --port every run starts there)"
     out.data.update(pose=s.name, joints=dict(zip(arm.joint_names, s.q.tolist())), replaced=s.replaced,
@@ -71,7 +80,7 @@ def _save(args: argparse.Namespace, out: _Out, arm) -> int:
     return EXIT_OK
 
 
-def _list(out: _Out, arm) -> int:
+def _list(out: Out, arm) -> int:
     saved = poses.saved(arm)
     frames = poses.keyframes(arm)
     out.data.update(poses={n: dict(v) for n, v in saved.items()}, keyframes=list(frames))
@@ -86,11 +95,11 @@ def _list(out: _Out, arm) -> int:
 
 
 # ------------------------------------------------------------------ go / move --joints
-def cmd_go(args: argparse.Namespace, out: _Out) -> int:
-    arm = _load(args)
+def cmd_go(args: argparse.Namespace, out: Out) -> int:
+    arm = arm_from(args)
     goal = poses.resolve(arm, args.name)  # an unknown name: exit 2 before the bus opens
-    _check_speed(args.speed)
-    rate = _rate(args, arm)
+    speed_from(args)
+    rate = rate_from(args, arm)
     label = f"{'pose' if goal.kind == 'pose' else 'keyframe'} {goal.name}"
     out.data.update(pose=goal.name, kind=goal.kind, clipped=list(goal.clipped))
     code = _joint_move(args, out, arm, goal.q, label, rate=rate)
@@ -103,21 +112,16 @@ def cmd_go(args: argparse.Namespace, out: _Out) -> int:
     return code
 
 
-def cmd_move_joints(args: argparse.Namespace, out: _Out) -> int:
+def cmd_move_joints(args: argparse.Namespace, out: Out) -> int:
     _refuse_cartesian_options(args, "--joints")
-    arm = _load(args)
+    arm = arm_from(args)
     goal = poses.joint_goal(arm, args.joints, degrees=args.deg)
-    _check_speed(args.speed)
-    rate = _rate(args, arm)
-    _check_positive("--tolerance", args.tolerance, "m")
-    if args.plot:
-        from armctl.controller.plot import require
-
-        require(args.plot)  # before anything moves
-    if args.viewer:
-        _check_viewer(args.port or arm.user.settings.port)
+    speed_from(args)
+    rate = rate_from(args, arm)
+    check_positive("--tolerance", args.tolerance, "m")
+    check_plot_viewer(args, arm)
     return _joint_move(args, out, arm, goal, "joints", rate=rate, tolerance=args.tolerance, plot=args.plot,
-                       viewer=args.viewer, sim_speed=args.sim_speed)
+                       viewer=args.viewer, real_time_factor=args.real_time_factor)
 
 
 def _refuse_cartesian_options(args: argparse.Namespace, what: str) -> None:
@@ -129,30 +133,31 @@ def _refuse_cartesian_options(args: argparse.Namespace, what: str) -> None:
         raise ValueError(f"{what} is a joint-space move: leave out {', '.join(given)} (those are for a tip target)")
 
 
-def _joint_move(args: argparse.Namespace, out: _Out, arm, goal: np.ndarray, label: str, *, rate: float,
+def _joint_move(args: argparse.Namespace, out: Out, arm, goal: np.ndarray, label: str, *, rate: float,
                 tolerance: float | None = None, plot: str | None = None, viewer: bool = False,
-                sim_speed: float | None = None) -> int:
+                real_time_factor: float | None = None) -> int:
     """Plan (with the checks), torque on, stream, report: the path of ``go`` and ``move --joints``."""
     goal_tip = None if arm.kinematic_only else arm.tip_pose(goal)[:3, 3]
-    with _open_bus(arm, args.port, out, speed=sim_speed) as bus:
-        q0 = bus.read_positions()
-        _refuse_uncalibrated(arm, bus, q0)
-        traj = arm.plan_joints(goal, q0, speed=args.speed)  # refused here: nothing was sent
-        shown = _start_viewer(bus) if viewer else None
-        bus.torque(True)
-        # planned again from where torque on holds the arm (it may have sagged meanwhile)
-        traj = arm.plan_joints(goal, bus.read_positions(), speed=args.speed)
+    shown = None
+
+    def starting(traj) -> None:
+        nonlocal shown
+        shown = start_viewer(bus) if viewer else None
         out.say(f"{arm.config.name}: moving to {label}, {traj.duration:.2f} s")
         out.say(f"  {_joints_text(arm, goal)}")
 
-        def on_tick(t) -> None:
-            if goal_tip is None:
-                out.progress(f"  {t.elapsed:5.2f} s  {t.phase:8s} joint distance {math.degrees(t.distance):6.2f} deg")
-            else:
-                d = float(np.linalg.norm(arm.tip_pose(t.measured)[:3, 3] - goal_tip))
-                out.progress(f"  {t.elapsed:5.2f} s  {t.phase:8s} distance {d * 1000:7.1f} mm")
+    def on_cycle(c: Cycle) -> None:
+        if goal_tip is None:
+            out.progress(f"  {c.elapsed:5.2f} s  {c.phase:8s} joint distance {math.degrees(c.distance):6.2f} deg")
+        else:
+            d = float(np.linalg.norm(arm.tip_pose(c.measured)[:3, 3] - goal_tip))
+            out.progress(f"  {c.elapsed:5.2f} s  {c.phase:8s} distance {d * 1000:7.1f} mm")
 
-        report = arm.execute(bus, traj, rate_hz=rate, on_cycle=on_tick, stop_event=_sigint_event())
+    with open_bus(arm, args.port, out, real_time_factor=real_time_factor) as bus:
+        q0 = bus.read_positions()
+        refuse_uncalibrated(arm, bus, q0)
+        report = plan_and_execute(arm, bus, lambda q: arm.plan_joints(goal, q, speed=args.speed), rate_hz=rate,
+                                  start=q0, before_stream=starting, on_cycle=on_cycle, stop_event=stop_event()).report
         out.end_progress()
         q_end = bus.read_positions()
         if shown is not None:
@@ -171,23 +176,18 @@ def _joint_move(args: argparse.Namespace, out: _Out, arm, goal: np.ndarray, labe
         goal=dict(zip(arm.joint_names, goal.tolist())),
         joints=dict(zip(arm.joint_names, q_end.tolist())),
         final_joint_error=report.final_joint_error,
-        duration=report.duration,
-        ticks=report.cycles,
-        overruns=report.overruns,
-        retries=report.retries,
+        rate_hz=rate,
+        **loop_data(report),
     )
     if plot:
-        from armctl.controller.plot import plot_move
-
         plot_move(plot, arm, report, report.history.measured[0] if len(report.history.measured) else goal, goal,
                   target=goal_tip)
         out.say(f"plot written to {plot}")
     if report.interrupted:
-        return out.finish(EXIT_NOT_REACHED, "interrupted: the arm was stopped smoothly and holds where it is")
-    where = f"tip at {_vec(tip)} m, {err * 1000:.2f} mm from the goal's" if err is not None else \
+        return out.finish(EXIT_NOT_REACHED, INTERRUPTED)
+    where = f"tip at {vec(tip)} m, {err * 1000:.2f} mm from the goal's" if err is not None else \
         f"joints {math.degrees(report.final_joint_error):.2f} deg from the goal"
-    out.say(f"done in {report.duration:.2f} s: {where} ({report.cycles} ticks, {report.overruns} overruns, "
-            f"{report.retries} retries)")
+    out.say(f"done in {report.duration:.2f} s: {where} ({loop_counts(report)})")
     if not report.reached:
         return out.finish(EXIT_NOT_REACHED, "; ".join(filter(None, [f"{label} not reached", arm.shortfall(report)])))
     if not reached:
@@ -197,11 +197,11 @@ def _joint_move(args: argparse.Namespace, out: _Out, arm, goal: np.ndarray, labe
 
 
 # ------------------------------------------------------------------ move --relative
-def cmd_move_relative(args: argparse.Namespace, out: _Out) -> int:
-    """The present tip (read from the bus, or the simulation's start) plus the offset, then ``move``."""
+def relative_to_absolute(args: argparse.Namespace, out: Out) -> None:
+    """The present tip (read from the bus, or the simulation's start) plus the offset: X Y Z of ``args``."""
     if args.x is not None or args.y is not None or args.z is not None:
         raise ValueError("--relative moves from the present tip: leave out X Y Z")
-    arm = _load(args)
+    arm = arm_from(args)
     arm.require_driven_chain()
     frame: poses.Frame = "tool" if args.tool else "base"
     port = args.port or arm.user.settings.port
@@ -209,22 +209,52 @@ def cmd_move_relative(args: argparse.Namespace, out: _Out) -> int:
     # driver's warnings wait for the move's own open so each is said once
     with arm.open_bus(port, exit_policy=ExitPolicy.HOLD) as bus:
         q = bus.read_positions()
-        _refuse_uncalibrated(arm, bus, q)
+        refuse_uncalibrated(arm, bus, q)
     p_start, p_target = poses.relative_target(arm, q, args.relative, frame)
     out.data.update(relative=list(map(float, args.relative)), frame=frame, start_tip=p_start)
-    out.say(f"{arm.config.name}: the tip is at {_vec(p_start)} m; {_vec(args.relative)} m along the "
+    out.say(f"{arm.config.name}: the tip is at {vec(p_start)} m; {vec(args.relative)} m along the "
             f"{'tool' if args.tool else 'base'} frame's axes")
     args.x, args.y, args.z = (float(v) for v in p_target)
     args.relative, args.tool = None, False  # now an absolute target
-    return cmd_move(args, out)
 
 
-def cmd_move_other(args: argparse.Namespace, out: _Out) -> int:
-    """``move`` with --joints or --relative (and their --deg / --tool)."""
+def check_move_options(args: argparse.Namespace) -> None:
+    """``move``'s --deg goes with --joints, --tool with --relative."""
     if args.deg and args.joints is None:
         raise ValueError("--deg gives --joints values in degrees: add --joints Q1 ... Qn")
     if args.tool and args.relative is None:
         raise ValueError("--tool gives the --relative offset in the tool frame: add --relative DX DY DZ")
-    if args.joints is not None:
-        return cmd_move_joints(args, out)
-    return cmd_move_relative(args, out)
+
+
+# ------------------------------------------------------------------ arguments
+def add_move_options(p: argparse.ArgumentParser) -> None:
+    """``move --joints`` / ``--relative``."""
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--joints", nargs="+", type=float, metavar="Q",
+                   help="a joint-space move: one value per servo joint in arm.toml order (gripper included) [rad, m on a slide]")
+    g.add_argument("--relative", nargs=3, type=float, metavar=("DX", "DY", "DZ"),
+                   help="move the tip by this much from where it is [m], along the base (world) axes")
+    p.add_argument("--deg", action="store_true", help="--joints values in deg (mm on a slide), as armctl where prints them")
+    p.add_argument("--tool", action="store_true", help="--relative along the tool (tip) frame's axes instead")
+
+
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    """``pose save|list|delete`` and ``go NAME``."""
+    p = sub.add_parser("pose", help="save, list or delete named poses (joint angles, gripper included)")
+    verbs = p.add_subparsers(dest="pose_command", metavar="{save,list,delete}", required=True, parser_class=Parser)
+    q = verbs.add_parser("save", help="save the present joint angles as NAME (in the user config file)")
+    q.add_argument("name", metavar="NAME", help="a simple identifier, not a keyframe's name (home, rest)")
+    add_common(q)
+    q = verbs.add_parser("list", help="the saved poses and the model's keyframes")
+    add_common(q, port=False)
+    q = verbs.add_parser("delete", help="delete the saved pose NAME")
+    q.add_argument("name", metavar="NAME")
+    add_common(q, port=False)
+    p.set_defaults(func=cmd_pose)
+
+    p = sub.add_parser("go", help="move to a saved pose or a keyframe of the model (joint space, move's checks)")
+    p.add_argument("name", metavar="NAME", help="a saved pose (armctl pose list) or a keyframe (home, rest)")
+    add_common(p)
+    add_speed(p)
+    add_rate(p)
+    p.set_defaults(func=cmd_go)

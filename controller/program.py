@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from armctl.controller.cli_common import arm_from, open_bus, rate_from, refuse_uncalibrated
 from armctl.drivers.errors import ArmError, ConfigError
 
 if TYPE_CHECKING:
@@ -236,18 +237,17 @@ def run(session: Any, planned: list[PlannedStep], default_speed: float = 1.0, on
 
 def cmd_run(args: argparse.Namespace, out: Any) -> int:
     """``armctl run FILE.toml [--dry-run]``."""
-    from armctl.controller import cli
     from armctl.controller.session import NotReachedError, Session
 
     program = load(args.file)
-    arm = cli._load(args)
+    arm = arm_from(args)
     if program.arm is not None and program.arm != arm.config.name:
         raise ConfigError(f"{program.path} is written for the {program.arm}, not the {arm.config.name}: "
                           f"run it with --arm {program.arm}")  # fmt: skip
-    rate = cli._rate(args, arm)
-    with cli._open_bus(arm, args.port, out) as bus:
+    rate = rate_from(args, arm)
+    with open_bus(arm, args.port, out) as bus:
         q0 = bus.read_positions()
-        cli._refuse_uncalibrated(arm, bus, q0)
+        refuse_uncalibrated(arm, bus, q0)
         planned = plan(arm, program, q0)
         total = sum(p.duration for p in planned)
         out.data.update(arm=arm.config.name, program=str(program.path), steps=len(planned), planned_time=total)

@@ -46,7 +46,7 @@ from numpy.typing import ArrayLike
 
 from armctl.controller import follow, poses
 from armctl.controller.arm import Arm, Target
-from armctl.controller.config import RATE_HZ_DEFAULT, RATE_RANGE_HZ
+from armctl.controller.execute import check_speed, control_rate, plan_and_execute
 from armctl.drivers.base import ExitPolicy, ServoBus
 from armctl.drivers.errors import ArmError, ConfigError, NotConnectedError
 
@@ -175,12 +175,10 @@ class Session:
         tol = self.arm.user.settings.orientation_tolerance
         target = Target.parse(xyz, rpy=rpy, quat=quat, axis=axis, orientation_tolerance=tol)
         self.arm.require_driven_chain()
-        _check_speed(speed)
+        check_speed(speed)
 
-        def plan(q: np.ndarray):
-            return self.arm.plan(target, q, linear=linear, speed=speed).trajectory
-
-        return self._run(plan, target.position, f"target {_fmt(target.position)} m")
+        return self._run(lambda q: self.arm.plan(target, q, linear=linear, speed=speed), target.position,
+                         f"target {_fmt(target.position)} m")
 
     def move_relative(self, offset: ArrayLike, *, tool: bool = False, linear: bool = False, speed: float = 1.0) -> MoveResult:
         """Move the tip by ``offset`` [m] from where it is, along the world axes or (``tool``) the tip frame's."""
@@ -283,17 +281,14 @@ class Session:
 
     # ------------------------------------------------------------ the one path
     def _joints(self, goal: np.ndarray, label: str, speed: float) -> MoveResult:
-        _check_speed(speed)
+        check_speed(speed)
         goal_tip = None if self.arm.kinematic_only else self.arm.tip_pose(goal)[:3, 3]
         return self._run(lambda q: self.arm.plan_joints(goal, q, speed=speed), goal_tip, label)
 
     def _run(self, plan: Any, goal_tip: np.ndarray | None, label: str) -> MoveResult:
-        """Plan from the present pose (refusals raise here: nothing sent), torque on, plan again from
-        where torque on holds the arm, stream, measure. Ctrl-C decelerates the arm to a halt (the
-        loop's stop), then raises KeyboardInterrupt."""
-        plan(self.bus.read_positions())
-        self.bus.torque(True)
-        report = self.arm.execute(self.bus, plan(self.bus.read_positions()), rate_hz=self.rate_hz)
+        """``execute.plan_and_execute`` (refusals raise before anything is sent), then measure.
+        Ctrl-C decelerates the arm to a halt (the loop's stop), then raises KeyboardInterrupt."""
+        report = plan_and_execute(self.arm, self.bus, plan, rate_hz=self.rate_hz).report
         q = self.bus.read_positions()
         tip = None if goal_tip is None else self.arm.tip_pose(q)[:3, 3]
         err = math.nan if tip is None else float(np.linalg.norm(tip - goal_tip))
@@ -318,7 +313,7 @@ def connect(
     rate_hz: float | None = None,
     tolerance: float = 1e-3,
     exit_policy: ExitPolicy | str = ExitPolicy.HOLD,
-    sim_speed: float | None = None,
+    real_time_factor: float | None = None,
 ) -> Session:
     """Open an arm for moving, as the ``armctl`` command does; use it as a context manager.
 
@@ -330,7 +325,8 @@ def connect(
         rate_hz: control-loop rate [Hz] (default ``[settings] rate_hz``, else 100).
         tolerance: tip error counted as reached [m].
         exit_policy: what closing does to the arm: "hold" (default), "torque-off" or "rest".
-        sim_speed: the simulation's speed (sim time per wall time), for port None.
+        real_time_factor: the simulation's sim time per wall time (default ``[settings] speed``, else 1),
+            for port None; not ``speed``, the fraction of the joints' velocity limits a move takes.
 
     Returns:
         An open ``Session``; the bus handshake has run and the arm has been checked calibrated.
@@ -339,11 +335,8 @@ def connect(
         ConfigError (bad arm, file, or an arm that reads uncalibrated), CommError / ServoFault (bus).
     """
     a = Arm.load(arm, config)
-    rate = float(rate_hz if rate_hz is not None else a.user.settings.rate_hz or RATE_HZ_DEFAULT)
-    lo, hi = RATE_RANGE_HZ
-    if not lo <= rate <= hi:  # nan fails too
-        raise ValueError(f"rate_hz must be within {lo:g}..{hi:g} Hz, got {rate:g} Hz")
-    bus = a.open_bus(port, exit_policy=ExitPolicy(exit_policy), speed=sim_speed)
+    rate = control_rate(rate_hz, a)
+    bus = a.open_bus(port, exit_policy=ExitPolicy(exit_policy), speed=real_time_factor)
     bus.open()
     try:
         why = a.uncalibrated(bus.read_positions(), bus.limit_margin)
@@ -359,11 +352,6 @@ def _reread_poses(arm: Arm) -> Mapping[str, Mapping[str, float]]:
     from armctl.controller.config import load_user_config
 
     return load_user_config(arm.config.name, arm.user.path, missing_ok=True).poses
-
-
-def _check_speed(speed: float) -> None:
-    if not 0 < speed <= 1:
-        raise ValueError(f"speed must be a fraction in (0, 1], got {speed:g}")
 
 
 def _fmt(v: ArrayLike) -> str:

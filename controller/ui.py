@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Any
 from armctl.drivers.errors import ConfigError
 
 if TYPE_CHECKING:
-    from armctl.controller.cli import _Out
+    from armctl.controller.cli_common import Out
 
 INSTALL = "armctl ui needs the ui extra (viser), which is not installed: pip install 'armctl[ui]'"
 HTTP_PORT_DEFAULT = 8080
@@ -54,23 +54,23 @@ def _check_port_number(value: int) -> None:
         raise ValueError(f"--http-port must be a TCP port number 1..65535, got {value}")
 
 
-def run(args: argparse.Namespace, out: "_Out") -> int:
+def run(args: argparse.Namespace, out: "Out") -> int:
     """``armctl ui``: serve the page until Ctrl-C; the arm is held when it ends."""
-    from armctl.controller import cli, poses
+    from armctl.controller import cli_common, poses
     from armctl.controller.ui_page import Page, serve
 
     viser = require_viser()  # before anything opens
     _check_port_number(args.http_port)
-    arm = cli._load(args)
+    arm = cli_common.arm_from(args)
     arm.require_driven_chain()
-    rate = cli._rate(args, arm)
-    solver_arm = cli._load(args)  # the solver thread's own model data
+    rate = cli_common.rate_from(args, arm)
+    solver_arm = cli_common.arm_from(args)  # the solver thread's own model data
     if not is_loopback(args.host):
-        cli._warn(f"serving on {args.host}: anyone who can reach port {args.http_port} of this machine can move the arm")
-    quit = cli._sigint_event()
-    with cli._open_bus(arm, args.port, out) as bus:
+        cli_common.warn(f"serving on {args.host}: anyone who can reach port {args.http_port} of this machine can move the arm")
+    quit = cli_common.stop_event()
+    with cli_common.open_bus(arm, args.port, out) as bus:
         q = bus.read_positions()
-        cli._refuse_uncalibrated(arm, bus, q)
+        cli_common.refuse_uncalibrated(arm, bus, q)
         with contextlib.redirect_stdout(io.StringIO()):  # viser's banner: armctl prints its own URL line
             server = viser.ViserServer(host=args.host, port=args.http_port, label=f"armctl ui: {arm.config.name}",
                                        verbose=False)
@@ -90,7 +90,7 @@ def run(args: argparse.Namespace, out: "_Out") -> int:
                 solver.join(5.0)
             server.stop()
     out.say("armctl ui: stopped; the arm holds where it is")
-    return cli.EXIT_OK
+    return cli_common.EXIT_OK
 
 
 def add_parser(sub: Any, add_rate: Any) -> argparse.ArgumentParser:

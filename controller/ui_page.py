@@ -28,6 +28,7 @@ import mujoco
 import numpy as np
 
 from armctl.controller import checks
+from armctl.controller.execute import plan_and_execute
 from armctl.drivers.errors import ArmError, CommError, NotConnectedError, ServoFault
 
 if TYPE_CHECKING:
@@ -438,12 +439,11 @@ def _move(page: Page, bus: Any, arm: "Arm", rate: float, quit: threading.Event, 
           target: "Target | None", poses: Any) -> str:
     """One Move or Home with ``armctl move`` / ``armctl home``'s plan and checks (refusals raise
     before anything is sent); returns the line the page shows."""
-    q0 = _present(bus)
     if what == "move":
         assert target is not None
 
         def plan(q: np.ndarray) -> Any:
-            return arm.plan(target, q).trajectory
+            return arm.plan(target, q)
         goal_tip = target.position
     else:
         goal = poses.resolve(arm, arm.config.home).q
@@ -451,18 +451,16 @@ def _move(page: Page, bus: Any, arm: "Arm", rate: float, quit: threading.Event, 
         def plan(q: np.ndarray) -> Any:
             return arm.plan_joints(goal, q)
         goal_tip = arm.tip_pose(goal)[:3, 3]
-    traj = plan(q0)  # raises before any motion
-    bus.torque(True)
-    q1 = _present(bus)
-    if np.max(np.abs(q1 - q0)) > 0.02:  # the arm moved (sagged) while planning
-        traj = plan(q1)
-    page.moving = True
 
-    def on_tick(t: Any) -> None:
-        page.show_present(t.measured)
+    def moving(_plan: Any) -> None:
+        page.moving = True
+
+    def on_cycle(c: Any) -> None:
+        page.show_present(c.measured)
 
     try:
-        report = arm.execute(bus, traj, rate_hz=rate, on_cycle=on_tick, stop_event=_Either(quit, page.stop))  # type: ignore[arg-type]
+        report = plan_and_execute(arm, bus, plan, rate_hz=rate, read=lambda: _present(bus), before_stream=moving,
+                                  on_cycle=on_cycle, stop_event=_Either(quit, page.stop)).report  # type: ignore[arg-type]
     finally:
         page.moving = False
     time.sleep(0.05)

@@ -27,6 +27,7 @@ import mujoco
 import numpy as np
 
 from armctl.controller import checks, ik_batch, seeds
+from armctl.controller.cli_common import arm_from
 
 if TYPE_CHECKING:
     from armctl.controller.arm import Arm
@@ -164,7 +165,6 @@ def plot(path: str | Path, arm: "Arm", slices: list[Slice], title: str) -> None:
 
 def cmd_workspace(args: argparse.Namespace, out: Any) -> int:
     from armctl.controller.arm import Target
-    from armctl.controller.cli import _load
 
     for name in ("z", "y", "step"):
         if not math.isfinite(getattr(args, name)):
@@ -175,7 +175,7 @@ def cmd_workspace(args: argparse.Namespace, out: Any) -> int:
         from armctl.controller.plot import require
 
         require(args.plot)
-    arm = _load(args)
+    arm = arm_from(args)
     axis = rotation = None
     if args.axis is not None:
         axis = Target.parse((0.0, 0.0, 0.0), axis=args.axis).axis

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from clihelp import run_armctl
+from simbus import start_bus
 from armctl.controller import calibrate
 from armctl.controller.config import load_arm, load_user_config, write_calibration
 
@@ -42,6 +43,25 @@ def test_move_json_reports_the_tip(tmp_path: Path) -> None:
     data = json.loads(r.stdout)
     assert data["reached"] and data["exit_code"] == 0
     assert np.linalg.norm(np.array(data["tip"]) - [0.2, 0.0, 0.15]) < 0.002
+
+
+def test_the_user_files_rate_is_the_default_and_rate_overrides_it(tmp_path: Path) -> None:
+    """``armctl move 0.2 0 0.15 --port P --json`` with ``[settings] rate_hz = 50`` in the user's file: the
+    loop runs at 50 Hz, as its JSON says and the goals on the wire show (at most 50 a second per servo:
+    the loop never runs ahead of its grid; on a loaded host it runs slower, so no lower bound); then
+    ``armctl move 0.2 0.05 0.12 --rate 100 ...``: --rate overrides the file."""
+    config = tmp_path / "so101.toml"
+    config.write_text("[settings]\nrate_hz = 50.0\n")
+    with start_bus("so101") as bus:
+        for target, options, rate in ((("0.2", "0", "0.15"), (), 50.0), (("0.2", "0.05", "0.12"), ("--rate", "100"), 100.0)):
+            mark = len(bus.goals())
+            r = run_armctl("move", *target, "--port", bus.port, "--json", *options, config=config)
+            assert r.returncode == 0, r.stderr
+            data = json.loads(r.stdout)
+            assert data["rate_hz"] == rate
+            t = [g["t"] for g in bus.goals(mark) if g["servo_id"] == 1]  # sim time of each goal that reached servo 1 [s]
+            per_second = (len(t) - 1) / (t[-1] - t[0])
+            assert per_second <= 1.1 * rate, (rate, per_second)  # the loop's grid: never faster than its rate
 
 
 @pytest.mark.parametrize(
