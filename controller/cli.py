@@ -1,7 +1,7 @@
 """The ``armctl`` command: the parser of every subcommand and ``main``.
 
 Each group of commands lives in its own module (``cli_motion``: move, ik, where, home, rest,
-grip; ``cli_poses``: pose, go, move --joints / --relative; ``cli_follow``; ``cli_servo``: torque,
+grip; ``cli_poses``: pose, go, move --joints / --relative; ``cli_follow``; ``cli_jog``; ``cli_servo``: torque,
 reboot, stop, scan, setup-servo; ``cli_calibrate``), with what they share in ``cli_common``.
 ``armctl sim-bus ...`` is handed to the virtual bus's own parser.
 
@@ -17,21 +17,9 @@ import os
 import sys
 from collections.abc import Callable, Sequence
 
-from armctl.controller import cli_calibrate, cli_follow, cli_motion, cli_poses, cli_servo, program, ui, workspace
+from armctl.controller import cli_calibrate, cli_common, cli_follow, cli_jog, cli_motion, cli_poses, cli_servo, program, ui, workspace
 from armctl.controller.arm import RefusedError, UnreachableError
 from armctl.controller.calibrate import CalibrationAborted
-from armctl.controller.cli_common import (
-    EXIT_FAULT,
-    EXIT_NOT_REACHED,
-    EXIT_USAGE,
-    Out,
-    Parser,
-    add_common,
-    add_rate,
-    check_positive,
-    drop_stdout,
-    set_scene,
-)
 from armctl.controller.trajectory import PathError
 from armctl.drivers.errors import (
     ArmError,
@@ -49,18 +37,18 @@ from armctl.sim.bus import main as sim_bus_main
 def sim_bus(argv: Sequence[str]) -> int:
     """``armctl sim-bus ...``: every argument goes to the virtual bus as it is (its own --help too),
     parsed with armctl's one-line errors."""
-    return sim_bus_main(list(argv), prog="armctl sim-bus", parser_class=Parser)
+    return sim_bus_main(list(argv), prog="armctl sim-bus", parser_class=cli_common.Parser)
 
 
-def cmd_run(args: argparse.Namespace, out: Out) -> int:
-    check_positive("--tolerance", args.tolerance, "m")
+def cmd_run(args: argparse.Namespace, out: cli_common.Out) -> int:
+    cli_common.check_positive("--tolerance", args.tolerance, "m")
     return program.cmd_run(args, out)
 
 
 def _add_workspace(sub: argparse._SubParsersAction) -> None:
     """``workspace`` (controller.workspace)."""
     p = sub.add_parser("workspace", help="where the tip can go (with move's checks): a top and a side slice through the base")
-    add_common(p, port=False)
+    cli_common.add_common(p, port=False)
     g = p.add_mutually_exclusive_group()
     g.add_argument("--axis", nargs=3, type=float, metavar=("AX", "AY", "AZ"),
                    help="the tool axis's world direction (e.g. 0 0 -1: pointing down)")
@@ -76,26 +64,27 @@ def _add_run(sub: argparse._SubParsersAction) -> None:
     """``run FILE.toml`` (controller.program)."""
     p = sub.add_parser("run", help="run a program of steps (move, joints, go, grip, wait) from a TOML file, all checked first")
     p.add_argument("file", metavar="FILE.toml", help="the program (see examples/pick_place.toml)")
-    add_common(p)
+    cli_common.add_common(p)
     p.add_argument("--dry-run", action="store_true", help="plan and check every step, print the plan and its time; move nothing")
     p.add_argument("--tolerance", type=float, default=0.001, help="tip error counted as reached [m] (default 0.001)")
-    add_rate(p)
+    cli_common.add_rate(p)
     p.set_defaults(func=cmd_run)
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = Parser(prog="armctl", description="Move a robot arm's tip to Cartesian targets (simulation by default).")
+    ap = cli_common.Parser(prog="armctl", description="Move a robot arm's tip to Cartesian targets (simulation by default).")
     # also before the command (`armctl --arm koch move ...`); the command's own --arm wins
     ap.add_argument("--arm", dest="global_arm", metavar="ARM", help="arm name or arm.toml path (default so101)")
-    sub = ap.add_subparsers(dest="command", required=True, parser_class=Parser)
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=cli_common.Parser)
     cli_motion.add_parsers(sub)
     cli_follow.add_parser(sub)
+    cli_jog.add_parser(sub)
     cli_poses.add_parsers(sub)
     _add_workspace(sub)
     _add_run(sub)
     cli_servo.add_parsers(sub)
     cli_calibrate.add_parser(sub)
-    ui.add_parser(sub, add_rate).set_defaults(func=ui.run)
+    ui.add_parser(sub, cli_common.add_rate).set_defaults(func=ui.run)
     # listed for `armctl --help` only: main() hands `sim-bus ...` to the bus's own parser
     sub.add_parser("sim-bus", help="serve a virtual servo bus on a pseudo-terminal (armctl sim-bus --help)", add_help=False)
     return ap
@@ -103,12 +92,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _exit_code(e: BaseException) -> int:
     if isinstance(e, (CommError, ServoFault, NotConnectedError)):
-        return EXIT_FAULT
+        return cli_common.EXIT_FAULT
     if isinstance(e, (UnreachableError, RefusedError, PathError, ProvisionError, CalibrationAborted)):
-        return EXIT_NOT_REACHED
+        return cli_common.EXIT_NOT_REACHED
     if isinstance(e, (ConfigError, ModelError, LimitError, ValueError)):
-        return EXIT_USAGE
-    return EXIT_FAULT
+        return cli_common.EXIT_USAGE
+    return cli_common.EXIT_FAULT
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -118,14 +107,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if hasattr(args, "arm"):
         args.arm = args.arm or args.global_arm or os.environ.get("ARMCTL_ARM") or "so101"
-    out = Out(getattr(args, "json", False))
-    func: Callable[[argparse.Namespace, Out], int] = args.func
+    out = cli_common.Out(getattr(args, "json", False))
+    func: Callable[[argparse.Namespace, cli_common.Out], int] = args.func
     try:
-        set_scene(getattr(args, "scene", None))
+        cli_common.set_scene(getattr(args, "scene", None))
         code = func(args, out)
-    except BrokenPipeError:  # a write that bypassed Out (stdout's reader has gone): end quietly
-        drop_stdout()
-        return EXIT_FAULT
+    except BrokenPipeError:  # a write that bypassed cli_common.Out (stdout's reader has gone): end quietly
+        cli_common.drop_stdout()
+        return cli_common.EXIT_FAULT
     except (ArmError, ValueError) as e:
         msg = " ".join(str(e).split("\n")[0].split()) if not isinstance(e, ArmError) else str(e).splitlines()[0]
         extra = [ln.strip() for ln in str(e).splitlines()[1:] if ln.strip()]
@@ -133,9 +122,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             msg = f"{msg} {'; '.join(extra)}"
         return out.finish(_exit_code(e), msg)
     except OSError as e:
-        return out.finish(EXIT_FAULT, f"{e.strerror or e}" + (f": {e.filename}" if getattr(e, "filename", None) else ""))
+        return out.finish(cli_common.EXIT_FAULT, f"{e.strerror or e}" + (f": {e.filename}" if getattr(e, "filename", None) else ""))
     except KeyboardInterrupt:
-        return out.finish(EXIT_NOT_REACHED, "interrupted")
+        return out.finish(cli_common.EXIT_NOT_REACHED, "interrupted")
     return out.finish(code)
 
 

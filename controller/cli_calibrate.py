@@ -9,17 +9,16 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from armctl.controller import calibrate
+from armctl.controller import calibrate, cli_common
 from armctl.controller.arm import Arm
 from armctl.controller.calibrate import CalibrationAborted
-from armctl.controller.cli_common import EXIT_OK, Out, add_common, open_bus
 from armctl.controller.config import Calibration, UserConfig, load_arm, load_user_config, write_calibration
 from armctl.drivers.base import ExitPolicy
 from armctl.drivers.calibration import from_lerobot
 from armctl.drivers.provision import read_raw_positions
 
 
-def _ask(out: Out) -> Callable[[str], None]:
+def _ask(out: cli_common.Out) -> Callable[[str], None]:
     stream = sys.stderr if out.as_json else sys.stdout
 
     def ask(text: str) -> None:
@@ -30,7 +29,7 @@ def _ask(out: Out) -> Callable[[str], None]:
     return ask
 
 
-def cmd_calibrate(args: argparse.Namespace, out: Out) -> int:
+def cmd_calibrate(args: argparse.Namespace, out: cli_common.Out) -> int:
     config = load_arm(args.arm)
     user = load_user_config(config.name, args.config, missing_ok=not args.out)  # it writes that file
     dest = Path(args.out).expanduser() if args.out else user.path
@@ -53,7 +52,7 @@ def cmd_calibrate(args: argparse.Namespace, out: Out) -> int:
             raise ValueError("calibrate needs the arm's serial port: --port PORT (or --from-lerobot FILE)")
         # the nominal calibration: whatever the user file says now is what is being replaced
         arm = Arm(config, UserConfig(Calibration(source=user.path), user.settings, user.path))
-        with open_bus(arm, port, out, exit_policy=ExitPolicy.HOLD) as bus:
+        with cli_common.open_bus(arm, port, out, exit_policy=ExitPolicy.HOLD) as bus:
             say(f"{config.name} on {port}: torque goes off now, the arm goes limp: support it.")
             bus.torque(False)
             results = calibrate.run(
@@ -87,12 +86,12 @@ def cmd_calibrate(args: argparse.Namespace, out: Out) -> int:
         )
     if not args.from_lerobot:
         out.say("torque is off (the arm is limp); `armctl torque on` holds it where it is")
-    return EXIT_OK
+    return cli_common.EXIT_OK
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("calibrate", help="record the zero pose (and ranges, directions) by hand; writes the user calibration")
-    add_common(p)
+    cli_common.add_common(p)
     p.add_argument("--no-ranges", action="store_true", help="skip the range-of-motion step (keep the model's limits)")
     p.add_argument("--directions", action="store_true", help="also measure each joint's direction (a step per joint)")
     p.add_argument("--out", metavar="FILE", help="write here instead of the user config file")

@@ -18,50 +18,31 @@ import time
 
 import numpy as np
 
-from armctl.controller import follow
-from armctl.controller.cli_common import (
-    EXIT_NOT_REACHED,
-    EXIT_OK,
-    INTERRUPTED,
-    Out,
-    add_common,
-    add_rate,
-    add_real_time_factor,
-    arm_from,
-    check_positive,
-    loop_counts,
-    loop_data,
-    open_bus,
-    rate_from,
-    refuse_uncalibrated,
-    stop_event,
-    vec,
-    warn,
-)
+from armctl.controller import cli_common, follow
 
 
-def cmd_follow(args: argparse.Namespace, out: Out) -> int:
-    arm = arm_from(args)
-    rate = rate_from(args, arm)
-    check_positive("--tolerance", args.tolerance, "m")
+def cmd_follow(args: argparse.Namespace, out: cli_common.Out) -> int:
+    arm = cli_common.arm_from(args)
+    rate = cli_common.rate_from(args, arm)
+    cli_common.check_positive("--tolerance", args.tolerance, "m")
     arm.require_driven_chain()
     tolerance = arm.user.settings.orientation_tolerance
     held: list[follow.Held] = []
 
     def on_held(h: follow.Held) -> None:
         held.append(h)
-        warn(h.message)
+        cli_common.warn(h.message)
 
     def parse(line: object) -> object:
         return follow.parse_line(str(line), orientation_tolerance=tolerance)
 
-    with open_bus(arm, args.port, out, real_time_factor=args.real_time_factor) as bus:
-        refuse_uncalibrated(arm, bus, bus.read_positions())
+    with cli_common.open_bus(arm, args.port, out, real_time_factor=args.real_time_factor) as bus:
+        cli_common.refuse_uncalibrated(arm, bus, bus.read_positions())
         bus.torque(True)
         out.say(f"{arm.config.name}: following the targets on stdin, one JSON object a line")
         try:
             report = follow.follow(arm, bus, iter(sys.stdin.readline, ""), rate_hz=rate, parse=parse, what="line",
-                                   on_held=on_held, stop_event=stop_event())
+                                   on_held=on_held, stop_event=cli_common.stop_event())
         except ValueError as e:
             out.data.update(arm=arm.config.name, held=[_held_json(h) for h in held])
             raise ValueError(f"{e}: the arm stopped and holds where it is") from e
@@ -83,24 +64,24 @@ def cmd_follow(args: argparse.Namespace, out: Out) -> int:
         tip=tip,
         joints=dict(zip(arm.joint_names, q_end.tolist())),
         rate_hz=rate,
-        **loop_data(move),
+        **cli_common.loop_data(move),
     )
     if move.interrupted:
-        return out.finish(EXIT_NOT_REACHED, INTERRUPTED)
+        return out.finish(cli_common.EXIT_NOT_REACHED, cli_common.INTERRUPTED)
     if last is None:
         out.say("no target on stdin: the arm holds where it was")
-        return EXIT_OK
+        return cli_common.EXIT_OK
     out.say(
-        f"done in {move.duration:.2f} s: {report.targets} targets, tip at {vec(tip)} m, error {err * 1000:.2f} mm "
-        f"from the last ({loop_counts(move)})"
+        f"done in {move.duration:.2f} s: {report.targets} targets, tip at {cli_common.vec(tip)} m, error {err * 1000:.2f} mm "
+        f"from the last ({cli_common.loop_counts(move)})"
     )
     if err >= args.tolerance:
-        why = f"last target {vec(last.position)} m not reached: tip error {err * 1000:.2f} mm (tolerance " \
+        why = f"last target {cli_common.vec(last.position)} m not reached: tip error {err * 1000:.2f} mm (tolerance " \
               f"{args.tolerance * 1000:.1f} mm)"
         if report.held and np.array_equal(report.held[-1].target, last.position):
             why += f"; {report.held[-1].message}"
-        return out.finish(EXIT_NOT_REACHED, why)
-    return EXIT_OK
+        return out.finish(cli_common.EXIT_NOT_REACHED, why)
+    return cli_common.EXIT_OK
 
 
 def _held_json(h: follow.Held) -> dict[str, object]:
@@ -111,9 +92,9 @@ def _held_json(h: follow.Held) -> dict[str, object]:
 def add_parser(sub: argparse._SubParsersAction) -> None:
     """``follow``: targets streamed on stdin."""
     p = sub.add_parser("follow", help="follow tip targets streamed on stdin, one JSON object a line ({\"xyz\": [X, Y, Z]})")
-    add_common(p)
-    add_rate(p)
+    cli_common.add_common(p)
+    cli_common.add_rate(p)
     p.add_argument("--tolerance", type=float, default=0.001,
                    help="tip error from the last target counted as reached [m] (default 0.001)")
-    add_real_time_factor(p)
+    cli_common.add_real_time_factor(p)
     p.set_defaults(func=cmd_follow)

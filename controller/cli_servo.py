@@ -10,40 +10,30 @@ import signal
 import time
 from collections.abc import Callable
 
-from armctl.controller.cli_common import (
-    EXIT_FAULT,
-    EXIT_NOT_REACHED,
-    EXIT_OK,
-    Out,
-    add_common,
-    arm_from,
-    open_bus,
-    warn,
-    warn_latency,
-)
+from armctl.controller import cli_common
 from armctl.controller.config import load_arm
 from armctl.drivers import provision
 from armctl.drivers.base import ExitPolicy
 from armctl.drivers.serialport import port_holder, port_holders
 
 
-def cmd_torque(args: argparse.Namespace, out: Out) -> int:
-    arm = arm_from(args)
+def cmd_torque(args: argparse.Namespace, out: cli_common.Out) -> int:
+    arm = cli_common.arm_from(args)
     on = args.state == "on"
     # the exit policy must not undo what was asked: hold keeps torque as it is
-    with open_bus(arm, args.port, out, exit_policy=ExitPolicy.HOLD) as bus:
+    with cli_common.open_bus(arm, args.port, out, exit_policy=ExitPolicy.HOLD) as bus:
         bus.torque(on)
     out.data.update(arm=arm.config.name, torque=on)
     out.say(f"{arm.config.name}: torque {'on (goal = present)' if on else 'off'}")
-    return EXIT_OK
+    return cli_common.EXIT_OK
 
 
-def cmd_reboot(args: argparse.Namespace, out: Out) -> int:
+def cmd_reboot(args: argparse.Namespace, out: cli_common.Out) -> int:
     """Dynamixel: reboot, then goal = present and torque back where it was on (``--torque-on``: on for all).
     Feetech has no reboot instruction: a latched error fails naming the power cycle (exit 3), and with
     none latched nothing is sent and armctl says so."""
-    arm = arm_from(args)
-    with open_bus(arm, args.port, out, exit_policy=ExitPolicy.HOLD) as bus:
+    arm = cli_common.arm_from(args)
+    with cli_common.open_bus(arm, args.port, out, exit_policy=ExitPolicy.HOLD) as bus:
         ids = tuple(args.ids) if args.ids else bus.ids
         bus.reboot(ids)  # Feetech: ServoFault (exit 3) naming the power cycle when an error is latched
         if args.torque_on:
@@ -64,15 +54,15 @@ def cmd_reboot(args: argparse.Namespace, out: Out) -> int:
     if still:
         s = still[0]
         return out.finish(
-            EXIT_FAULT, f"servo {s.id} ({s.joint}) still reports {', '.join(s.errors)} after its reboot: remove the cause"
+            cli_common.EXIT_FAULT, f"servo {s.id} ({s.joint}) still reports {', '.join(s.errors)} after its reboot: remove the cause"
         )
-    return EXIT_OK
+    return cli_common.EXIT_OK
 
 
 STOP_WAIT_S = 5.0  # how long `armctl stop` waits for the stopped process to let go of its port [s]
 
 
-def cmd_stop(args: argparse.Namespace, out: Out) -> int:
+def cmd_stop(args: argparse.Namespace, out: cli_common.Out) -> int:
     """Stop the armctl that holds ``--port`` (every port of this user without it): SIGTERM, which a move
     takes as Ctrl-C (decelerate, hold), then wait until it has let go of the port."""
     if args.port:
@@ -84,7 +74,7 @@ def cmd_stop(args: argparse.Namespace, out: Out) -> int:
     out.data.update(stopped=[{"port": p, "pid": pid} for p, pid in targets.items()])
     if not targets:
         where = f"on {args.port}" if args.port else "on any port"
-        return out.finish(EXIT_NOT_REACHED, f"nothing to stop: no armctl holds a servo bus {where}")
+        return out.finish(cli_common.EXIT_NOT_REACHED, f"nothing to stop: no armctl holds a servo bus {where}")
     for pid in targets.values():
         with contextlib.suppress(ProcessLookupError):
             os.kill(pid, signal.SIGTERM)
@@ -96,10 +86,10 @@ def cmd_stop(args: argparse.Namespace, out: Out) -> int:
         time.sleep(0.02)
     else:
         port, pid = next(iter(left.items()))
-        return out.finish(EXIT_FAULT, f"armctl (pid {pid}) still holds {port} {STOP_WAIT_S:.0f} s after the stop signal")
+        return out.finish(cli_common.EXIT_FAULT, f"armctl (pid {pid}) still holds {port} {STOP_WAIT_S:.0f} s after the stop signal")
     for port, pid in targets.items():
         out.say(f"stopped armctl (pid {pid}) on {port}: a move decelerates to a halt and holds there")
-    return EXIT_OK
+    return cli_common.EXIT_OK
 
 
 def _ids(text: str) -> list[int]:
@@ -116,34 +106,34 @@ def _ids(text: str) -> list[int]:
     return sorted(set(ids))
 
 
-def _progress(out: Out) -> Callable[[str, int, float, int], None]:
+def _progress(out: cli_common.Out) -> Callable[[str, int, float, int], None]:
     def show(vendor: str, baud: int, fraction: float, found: int) -> None:
         out.progress(f"  {vendor} at {baud:>7d} baud  {fraction * 100:3.0f} %  {found} found")
 
     return show
 
 
-def cmd_scan(args: argparse.Namespace, out: Out) -> int:
+def cmd_scan(args: argparse.Namespace, out: cli_common.Out) -> int:
     vendors = provision.VENDORS if args.vendor == "both" else (args.vendor,)
     ids = _ids(args.ids)
-    warn_latency(args.port)
+    cli_common.warn_latency(args.port)
     report = provision.scan(args.port, vendors, ids, args.bauds, progress=_progress(out))
     out.end_progress()
     rates = sum(len(r) for r in report.bauds.values())
     out.data.update(port=args.port, servos=[s.as_dict() for s in report.servos], elapsed=report.elapsed, notes=report.notes)
     where = f"{'/'.join(vendors)}, ids {ids[0]}-{ids[-1]}, {rates} baud rates, {report.elapsed:.1f} s"
     if not report.servos:
-        return out.finish(EXIT_NOT_REACHED, f"no servo answers on {args.port} ({where}): check power, cable and --vendor")
+        return out.finish(cli_common.EXIT_NOT_REACHED, f"no servo answers on {args.port} ({where}): check power, cable and --vendor")
     out.say(f"{len(report.servos)} servo{'s' if len(report.servos) > 1 else ''} on {args.port} ({where}):")
     out.say(f"  {'id':>3s}  {'model':20s} {'baud':>8s}  {'firmware':8s}  protocol")
     for s in report.servos:
         out.say(f"  {s.id:3d}  {s.model_name:20s} {s.baud:8d}  {s.firmware or '?':8s}  {s.vendor} {s.protocol}")
     for note in report.notes:
-        warn(note)
-    return EXIT_OK
+        cli_common.warn(note)
+    return cli_common.EXIT_OK
 
 
-def cmd_setup_servo(args: argparse.Namespace, out: Out) -> int:
+def cmd_setup_servo(args: argparse.Namespace, out: cli_common.Out) -> int:
     config = load_arm(args.arm)
     vendor = args.vendor or config.vendor
     new_id, expect = args.id, None
@@ -155,7 +145,7 @@ def cmd_setup_servo(args: argparse.Namespace, out: Out) -> int:
     if new_id is None:
         raise ValueError("give the new id: --id N (or --joint NAME to take it from the arm's arm.toml)")
     baud = args.baud if args.baud is not None else (config.baud if vendor == config.vendor else None)
-    warn_latency(args.port)
+    cli_common.warn_latency(args.port)
     out.say(f"looking for one {vendor} servo on {args.port} ...")
     result = provision.setup_servo(
         args.port, vendor, new_id, baud, expect_model=expect, ids=_ids(args.ids), bauds=args.bauds, progress=_progress(out)
@@ -170,7 +160,7 @@ def cmd_setup_servo(args: argparse.Namespace, out: Out) -> int:
         out.say(f"done in {result.elapsed:.1f} s: it answers as id {a.id} at {a.baud} baud")
     if args.joint:
         out.say(f"this is the {args.joint} servo of the {config.name}: label it, then connect the next one")
-    return EXIT_OK
+    return cli_common.EXIT_OK
 
 
 # ------------------------------------------------------------------ arguments
@@ -178,12 +168,12 @@ def add_parsers(sub: argparse._SubParsersAction) -> None:
     """``torque``, ``reboot``, ``stop``, ``scan`` and ``setup-servo``."""
     p = sub.add_parser("torque", help="torque on (goal = present) or off")
     p.add_argument("state", choices=("on", "off"))
-    add_common(p)
+    cli_common.add_common(p)
     p.set_defaults(func=cmd_torque)
 
     p = sub.add_parser("reboot", help="reboot servos (clears latched hardware errors)")
     p.add_argument("ids", nargs="*", type=int, help="servo ids (default: all)")
-    add_common(p)
+    cli_common.add_common(p)
     p.add_argument("--torque-on", action="store_true", help="torque back on afterwards (goal = present)")
     p.set_defaults(func=cmd_reboot)
 
