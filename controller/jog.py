@@ -98,7 +98,7 @@ class Jogger(Follower):
     """``loop.OnlineSource`` moving the goal a step per press; see the module docstring.
 
     ``press`` (or a ``presses`` queue shared with a key reader) may be fed from any thread; the presses
-    are planned in the loop's thread, one a tick. ``origin`` (bus order [rad]): the pose the steps start
+    are planned in the loop's thread, one a cycle. ``origin`` (bus order [rad]): the pose the steps start
     from, instead of the one the loop measures at its start -- the pose read before the torque went on,
     which ``armctl where`` shows (a servo's torque coming on lets the arm sag a little before the loop's
     feed-forward takes it back up).
@@ -131,7 +131,7 @@ class Jogger(Follower):
         return self._trajectory is None or t - self._t_plan >= self._trajectory.duration
 
     def _take_target(self, t: float) -> None:
-        """One press a tick (a burst of presses is taken over as many ticks, in order)."""
+        """One press a cycle (a burst of presses is taken over as many cycles, in order)."""
         if self.quitting or self.pending_grip is not None:
             return
         try:
