@@ -83,23 +83,15 @@ class Loop:
         if np.any(self.max_step <= 0) or np.any(self.max_err <= 0):
             raise ValueError("max_step and max_tracking_error must be positive")
         self.tracking_timeout = tracking_timeout
-        self.settle_tolerance = settle_tolerance
-        self.settle_velocity = settle_velocity
-        self.settle_timeout = settle_timeout
-        self.trim_time = trim_time
-        self.max_trim = max_trim
+        self.settle_tolerance, self.settle_velocity, self.settle_timeout = settle_tolerance, settle_velocity, settle_timeout
+        self.trim_time, self.max_trim = trim_time, max_trim
         self.trim = np.zeros(n)
-        self.goal_offset = goal_offset
-        self.tip_distance = tip_distance
-        self.tip_tolerance = tip_tolerance
+        self.goal_offset, self.tip_distance, self.tip_tolerance = goal_offset, tip_distance, tip_tolerance
         self.at_limit = np.zeros(n, dtype=bool)  # the last goal sent was clipped onto a limit ...
         self.clip_dir = np.zeros(n)  # ... in this direction (+1: it wanted beyond the upper limit)
-        self.stop_time = stop_time
-        self.status_every = status_every
-        self.on_cycle = on_cycle
-        self.stop_event = stop_event
-        self.clock = clock
-        self.sleep = sleep
+        self.stop_time, self.status_every = stop_time, status_every
+        self.on_cycle, self.stop_event = on_cycle, stop_event
+        self.clock, self.sleep = clock, sleep
         self.online = online
         if trajectory is None:  # an online source: its goal is known once it has started (prepare)
             self.goal = np.zeros(n)
