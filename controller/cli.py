@@ -17,7 +17,18 @@ import os
 import sys
 from collections.abc import Callable, Sequence
 
-from armctl.controller import cli_calibrate, cli_common, cli_follow, cli_jog, cli_motion, cli_poses, cli_servo, program, ui, workspace
+from armctl.controller import (
+    cli_calibrate,
+    cli_common,
+    cli_follow,
+    cli_jog,
+    cli_motion,
+    cli_poses,
+    cli_servo,
+    program,
+    ui,
+    workspace,
+)
 from armctl.controller.arm import RefusedError, UnreachableError
 from armctl.controller.calibrate import CalibrationAborted
 from armctl.controller.trajectory import PathError

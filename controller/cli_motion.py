@@ -158,7 +158,8 @@ def cmd_move(args: argparse.Namespace, out: cli_common.Out) -> int:
     out.say(f"done in {report.duration:.2f} s: tip at {cli_common.vec(tip[:3, 3])} m, error {err * 1000:.2f} mm"
             f" ({cli_common.loop_counts(report)})")
     if err >= args.tolerance:
-        return out.finish(cli_common.EXIT_NOT_REACHED, "; ".join(filter(None, [f"target not reached: tip error {err * 1000:.2f} mm (tolerance {args.tolerance * 1000:.1f} mm)", arm.shortfall(report)])))
+        why = f"target not reached: tip error {err * 1000:.2f} mm (tolerance {args.tolerance * 1000:.1f} mm)"
+        return out.finish(cli_common.EXIT_NOT_REACHED, "; ".join(filter(None, [why, arm.shortfall(report)])))
     return cli_common.EXIT_OK
 
 

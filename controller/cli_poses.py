@@ -135,7 +135,8 @@ def _joint_move(args: argparse.Namespace, out: cli_common.Out, arm, goal: np.nda
         q0 = bus.read_positions()
         cli_common.refuse_uncalibrated(arm, bus, q0)
         report = plan_and_execute(arm, bus, lambda q: arm.plan_joints(goal, q, speed=args.speed), rate_hz=rate,
-                                  start=q0, before_stream=starting, on_cycle=on_cycle, stop_event=cli_common.stop_event()).report
+                                  start=q0, before_stream=starting, on_cycle=on_cycle,
+                                  stop_event=cli_common.stop_event()).report
         out.end_progress()
         q_end = bus.read_positions()
         if shown is not None:
