@@ -1,4 +1,4 @@
-"""The command ``armctl jog``: the tip jogged from the keyboard (its arguments are wired in ``controller.cli``).
+"""The command ``armctl jog``: the tip jogged from the keyboard.
 
 Keys (``controller.jog.KEYS``): w/s +x/-x, a/d +y/-y, r/f +z/-z in the base frame (``t`` toggles the
 tool frame), i/k wrist pitch, j/l wrist roll, [ and ] the step down/up (default 5 mm; the wrist steps
@@ -18,34 +18,22 @@ import os
 import queue
 import sys
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from typing import Any, TextIO
 
 import numpy as np
 
-from armctl.controller import gripper, jog, loop
-from armctl.controller.cli import (
-    EXIT_NOT_REACHED,
-    EXIT_OK,
-    _add_rate,
-    _load,
-    _open_bus,
-    _Out,
-    _rate,
-    _refuse_uncalibrated,
-    _sigint_event,
-    _vec,
-    _warn,
-)
+from armctl.controller import cli_common, gripper, jog, loop
+from armctl.controller.loop_types import Cycle, MoveReport
 
 STATUS_HZ = 10.0  # the status line's refresh rate [Hz]
 
 
-def add_jog_command(sub: Any, common: Callable[..., None]) -> None:
+def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("jog", help="jog the tip from the keyboard (w/s a/d r/f, i/k j/l wrist, [ ] step, o/c grip, q quit)",
                        description="Jog the tip from the keyboard. Keys: " + jog.HELP + ".")
-    common(p)
-    _add_rate(p)
+    cli_common.add_common(p)
+    cli_common.add_rate(p)
     p.add_argument("--step", type=float, default=jog.DEFAULT_STEP * 1000,
                    help=f"the first step [mm] (default {jog.DEFAULT_STEP * 1000:g}; [ and ] step through "
                         f"{', '.join(f'{s * 1000:g}' for s in jog.STEPS)})")
@@ -53,23 +41,23 @@ def add_jog_command(sub: Any, common: Callable[..., None]) -> None:
     p.set_defaults(func=cmd_jog)
 
 
-def cmd_jog(args: argparse.Namespace, out: _Out) -> int:
-    arm = _load(args)
-    rate = _rate(args, arm)
+def cmd_jog(args: argparse.Namespace, out: cli_common.Out) -> int:
+    arm = cli_common.arm_from(args)
+    rate = cli_common.rate_from(args, arm)
     step = args.step / 1000.0
     if not (0.0 < step <= max(jog.STEPS)):
         raise ValueError(f"--step must be within 0..{max(jog.STEPS) * 1000:g} mm, got {args.step:g} mm")
     arm.require_driven_chain()
     geometry = gripper.arm_geometry(arm) if arm.config.gripper is not None else None
     presses: queue.SimpleQueue[jog.Key] = queue.SimpleQueue()
-    stop = _sigint_event()
+    stop = cli_common.stop_event()
     refusals: list[str] = []
     steps = 0
     tool = bool(args.tool)
-    report: loop.MoveReport | None = None
-    with _open_bus(arm, args.port, out) as bus:
+    report: MoveReport | None = None
+    with cli_common.open_bus(arm, args.port, out) as bus:
         origin = bus.read_positions()
-        _refuse_uncalibrated(arm, bus, origin)
+        cli_common.refuse_uncalibrated(arm, bus, origin)
         bus.torque(True)
         status = _Status(arm, origin, out)
         out.say(f"{arm.config.name}: jogging ({jog.HELP})")
@@ -84,7 +72,7 @@ def cmd_jog(args: argparse.Namespace, out: _Out) -> int:
                 try:
                     with status.running():
                         report = loop.run_online(bus, jogger, rate_hz=rate, goal_offset=arm.sag_offset,
-                                                 tip_distance=tip_distance, on_tick=status.tick, stop_event=stop,
+                                                 tip_distance=tip_distance, on_cycle=status.cycle, stop_event=stop,
                                                  keep_held=arm.off_chain)
                 finally:
                     refusals += [r.message for r in jogger.refusals]
@@ -109,9 +97,9 @@ def cmd_jog(args: argparse.Namespace, out: _Out) -> int:
                     joints=dict(zip(arm.joint_names, q_end.tolist())), interrupted=report.interrupted,
                     settled=report.reached, tip_error=report.tip_error)
     if report.interrupted:
-        return out.finish(EXIT_NOT_REACHED, "interrupted: the arm was stopped smoothly and holds where it is")
-    out.say(f"{arm.config.name}: {steps} steps, tip at {_vec(tip)} m; the arm holds there")
-    return EXIT_OK
+        return out.finish(cli_common.EXIT_NOT_REACHED, cli_common.INTERRUPTED)
+    out.say(f"{arm.config.name}: {steps} steps, tip at {cli_common.vec(tip)} m; the arm holds there")
+    return cli_common.EXIT_OK
 
 
 @contextlib.contextmanager
@@ -153,7 +141,7 @@ class _Status:
     """The one status line on a terminal (tip, step, frame, the last message), refreshed at STATUS_HZ from
     the last measured positions; without a terminal, refused steps and notes are warning lines."""
 
-    def __init__(self, arm: Any, q: np.ndarray, out: _Out) -> None:
+    def __init__(self, arm: Any, q: np.ndarray, out: cli_common.Out) -> None:
         self.arm = arm
         self.out = out
         self.live = out.live
@@ -164,8 +152,8 @@ class _Status:
         self._shown = ""
         self._done = threading.Event()
 
-    def tick(self, t: loop.Tick) -> None:
-        self._q = t.measured
+    def cycle(self, c: Cycle) -> None:
+        self._q = c.measured
 
     def say(self, note: str) -> None:
         self._note = note
@@ -195,7 +183,7 @@ class _Status:
             return
         if not self.live:
             for r in j.refusals[self._warned:]:
-                _warn(r.message)
+                cli_common.warn(r.message)
             self._warned = len(j.refusals)
         if j.message:
             self._note = j.message

@@ -1,11 +1,11 @@
 """The commands ``armctl pose save|list|delete``, ``armctl go NAME`` and ``armctl move --joints |
---relative`` (their arguments are wired in ``controller.cli``).
+--relative`` (``controller.cli_motion`` hands ``move`` with those options here).
 
 A joint-space move (``go``, ``move --joints``) runs as ``armctl home`` does, with ``move``'s checks:
 the goal inside the calibrated limits, no collision at it or along the path, the holding torque
 within the servos' (``Arm.plan_joints``), all before torque goes on; then the same loop
-(``Arm.execute``) and a report of where the tip ended, measured. ``move --relative`` turns the
-offset into an absolute target from the present tip and hands it to ``move``.
+(``execute.plan_and_execute``) and a report of where the tip ended, measured. ``move --relative``
+turns the offset into an absolute target from the present tip, which ``move`` then moves to.
 """
 
 from __future__ import annotations
@@ -15,23 +15,10 @@ import math
 
 import numpy as np
 
-from armctl.controller import poses
-from armctl.controller.cli import (
-    EXIT_NOT_REACHED,
-    EXIT_OK,
-    _check_positive,
-    _check_speed,
-    _check_viewer,
-    _load,
-    _open_bus,
-    _Out,
-    _rate,
-    _refuse_uncalibrated,
-    _sigint_event,
-    _start_viewer,
-    _vec,
-    cmd_move,
-)
+from armctl.controller import cli_common, poses
+from armctl.controller.execute import plan_and_execute
+from armctl.controller.loop_types import Cycle
+from armctl.controller.plot import plot_move
 from armctl.drivers.base import ExitPolicy
 
 
@@ -40,8 +27,8 @@ def _joints_text(arm, q: np.ndarray) -> str:
 
 
 # ------------------------------------------------------------------ pose
-def cmd_pose(args: argparse.Namespace, out: _Out) -> int:
-    arm = _load(args)
+def cmd_pose(args: argparse.Namespace, out: cli_common.Out) -> int:
+    arm = cli_common.arm_from(args)
     out.data.update(arm=arm.config.name, path=str(arm.user.path))
     if args.pose_command == "save":
         return _save(args, out, arm)
@@ -49,17 +36,17 @@ def cmd_pose(args: argparse.Namespace, out: _Out) -> int:
         path = poses.delete(arm, args.name)
         out.data.update(deleted=args.name)
         out.say(f"{arm.config.name}: deleted pose {args.name} from {path}")
-        return EXIT_OK
+        return cli_common.EXIT_OK
     return _list(out, arm)
 
 
-def _save(args: argparse.Namespace, out: _Out, arm) -> int:
+def _save(args: argparse.Namespace, out: cli_common.Out, arm) -> int:
     poses.check_name(arm, args.name)  # before the bus opens
     port = args.port or arm.user.settings.port
     # only reads: the exit policy must leave the arm as it is (torque as it was)
-    with _open_bus(arm, port, out, exit_policy=ExitPolicy.HOLD) as bus:
+    with cli_common.open_bus(arm, port, out, exit_policy=ExitPolicy.HOLD) as bus:
         q = bus.read_positions()
-        _refuse_uncalibrated(arm, bus, q)
+        cli_common.refuse_uncalibrated(arm, bus, q)
         s = poses.save(arm, args.name, q, bus.limit_margin)
     where = "" if port else f" (the simulation's start pose, the {arm.config.home} keyframe: without --port every run starts there)"
     out.data.update(pose=s.name, joints=dict(zip(arm.joint_names, s.q.tolist())), replaced=s.replaced,
@@ -68,10 +55,10 @@ def _save(args: argparse.Namespace, out: _Out, arm) -> int:
     out.say(f"  {_joints_text(arm, s.q)}")
     if s.clipped:
         out.say(f"  saved at the calibrated limits: {', '.join(s.clipped)}")
-    return EXIT_OK
+    return cli_common.EXIT_OK
 
 
-def _list(out: _Out, arm) -> int:
+def _list(out: cli_common.Out, arm) -> int:
     saved = poses.saved(arm)
     frames = poses.keyframes(arm)
     out.data.update(poses={n: dict(v) for n, v in saved.items()}, keyframes=list(frames))
@@ -82,42 +69,37 @@ def _list(out: _Out, arm) -> int:
     else:
         out.say(f"{arm.config.name}: no saved poses in {arm.user.path} (armctl pose save NAME saves the present one)")
     out.say(f"keyframes of the model: {', '.join(frames)}")
-    return EXIT_OK
+    return cli_common.EXIT_OK
 
 
 # ------------------------------------------------------------------ go / move --joints
-def cmd_go(args: argparse.Namespace, out: _Out) -> int:
-    arm = _load(args)
+def cmd_go(args: argparse.Namespace, out: cli_common.Out) -> int:
+    arm = cli_common.arm_from(args)
     goal = poses.resolve(arm, args.name)  # an unknown name: exit 2 before the bus opens
-    _check_speed(args.speed)
-    rate = _rate(args, arm)
+    cli_common.speed_from(args)
+    rate = cli_common.rate_from(args, arm)
     label = f"{'pose' if goal.kind == 'pose' else 'keyframe'} {goal.name}"
     out.data.update(pose=goal.name, kind=goal.kind, clipped=list(goal.clipped))
     code = _joint_move(args, out, arm, goal.q, label, rate=rate)
-    if code == EXIT_OK and goal.clipped:  # the nearest pose inside the limits, not the one asked
+    if code == cli_common.EXIT_OK and goal.clipped:  # the nearest pose inside the limits, not the one asked
         out.data["reached"] = False
         return out.finish(
-            EXIT_NOT_REACHED,
+            cli_common.EXIT_NOT_REACHED,
             f"{goal.name} pose not reached as asked: the calibrated limits ({arm.user.path}) clipped {', '.join(goal.clipped)}",
         )
     return code
 
 
-def cmd_move_joints(args: argparse.Namespace, out: _Out) -> int:
+def cmd_move_joints(args: argparse.Namespace, out: cli_common.Out) -> int:
     _refuse_cartesian_options(args, "--joints")
-    arm = _load(args)
+    arm = cli_common.arm_from(args)
     goal = poses.joint_goal(arm, args.joints, degrees=args.deg)
-    _check_speed(args.speed)
-    rate = _rate(args, arm)
-    _check_positive("--tolerance", args.tolerance, "m")
-    if args.plot:
-        from armctl.controller.plot import require
-
-        require(args.plot)  # before anything moves
-    if args.viewer:
-        _check_viewer(args.port or arm.user.settings.port)
+    cli_common.speed_from(args)
+    rate = cli_common.rate_from(args, arm)
+    cli_common.check_positive("--tolerance", args.tolerance, "m")
+    cli_common.check_plot_viewer(args, arm)
     return _joint_move(args, out, arm, goal, "joints", rate=rate, tolerance=args.tolerance, plot=args.plot,
-                       viewer=args.viewer, sim_speed=args.sim_speed)
+                       viewer=args.viewer, real_time_factor=args.real_time_factor)
 
 
 def _refuse_cartesian_options(args: argparse.Namespace, what: str) -> None:
@@ -129,30 +111,32 @@ def _refuse_cartesian_options(args: argparse.Namespace, what: str) -> None:
         raise ValueError(f"{what} is a joint-space move: leave out {', '.join(given)} (those are for a tip target)")
 
 
-def _joint_move(args: argparse.Namespace, out: _Out, arm, goal: np.ndarray, label: str, *, rate: float,
+def _joint_move(args: argparse.Namespace, out: cli_common.Out, arm, goal: np.ndarray, label: str, *, rate: float,
                 tolerance: float | None = None, plot: str | None = None, viewer: bool = False,
-                sim_speed: float | None = None) -> int:
+                real_time_factor: float | None = None) -> int:
     """Plan (with the checks), torque on, stream, report: the path of ``go`` and ``move --joints``."""
     goal_tip = None if arm.kinematic_only else arm.tip_pose(goal)[:3, 3]
-    with _open_bus(arm, args.port, out, speed=sim_speed) as bus:
-        q0 = bus.read_positions()
-        _refuse_uncalibrated(arm, bus, q0)
-        traj = arm.plan_joints(goal, q0, speed=args.speed)  # refused here: nothing was sent
-        shown = _start_viewer(bus) if viewer else None
-        bus.torque(True)
-        # planned again from where torque on holds the arm (it may have sagged meanwhile)
-        traj = arm.plan_joints(goal, bus.read_positions(), speed=args.speed)
+    shown = None
+
+    def starting(traj) -> None:
+        nonlocal shown
+        shown = cli_common.start_viewer(bus) if viewer else None
         out.say(f"{arm.config.name}: moving to {label}, {traj.duration:.2f} s")
         out.say(f"  {_joints_text(arm, goal)}")
 
-        def on_tick(t) -> None:
-            if goal_tip is None:
-                out.progress(f"  {t.elapsed:5.2f} s  {t.phase:8s} joint distance {math.degrees(t.distance):6.2f} deg")
-            else:
-                d = float(np.linalg.norm(arm.tip_pose(t.measured)[:3, 3] - goal_tip))
-                out.progress(f"  {t.elapsed:5.2f} s  {t.phase:8s} distance {d * 1000:7.1f} mm")
+    def on_cycle(c: Cycle) -> None:
+        if goal_tip is None:
+            out.progress(f"  {c.elapsed:5.2f} s  {c.phase:8s} joint distance {math.degrees(c.distance):6.2f} deg")
+        else:
+            d = float(np.linalg.norm(arm.tip_pose(c.measured)[:3, 3] - goal_tip))
+            out.progress(f"  {c.elapsed:5.2f} s  {c.phase:8s} distance {d * 1000:7.1f} mm")
 
-        report = arm.execute(bus, traj, rate_hz=rate, on_tick=on_tick, stop_event=_sigint_event())
+    with cli_common.open_bus(arm, args.port, out, real_time_factor=real_time_factor) as bus:
+        q0 = bus.read_positions()
+        cli_common.refuse_uncalibrated(arm, bus, q0)
+        report = plan_and_execute(arm, bus, lambda q: arm.plan_joints(goal, q, speed=args.speed), rate_hz=rate,
+                                  start=q0, before_stream=starting, on_cycle=on_cycle,
+                                  stop_event=cli_common.stop_event()).report
         out.end_progress()
         q_end = bus.read_positions()
         if shown is not None:
@@ -171,37 +155,32 @@ def _joint_move(args: argparse.Namespace, out: _Out, arm, goal: np.ndarray, labe
         goal=dict(zip(arm.joint_names, goal.tolist())),
         joints=dict(zip(arm.joint_names, q_end.tolist())),
         final_joint_error=report.final_joint_error,
-        duration=report.duration,
-        ticks=report.ticks,
-        overruns=report.overruns,
-        retries=report.retries,
+        rate_hz=rate,
+        **cli_common.loop_data(report),
     )
     if plot:
-        from armctl.controller.plot import plot_move
-
         plot_move(plot, arm, report, report.history.measured[0] if len(report.history.measured) else goal, goal,
                   target=goal_tip)
         out.say(f"plot written to {plot}")
     if report.interrupted:
-        return out.finish(EXIT_NOT_REACHED, "interrupted: the arm was stopped smoothly and holds where it is")
-    where = f"tip at {_vec(tip)} m, {err * 1000:.2f} mm from the goal's" if err is not None else \
+        return out.finish(cli_common.EXIT_NOT_REACHED, cli_common.INTERRUPTED)
+    where = f"tip at {cli_common.vec(tip)} m, {err * 1000:.2f} mm from the goal's" if err is not None else \
         f"joints {math.degrees(report.final_joint_error):.2f} deg from the goal"
-    out.say(f"done in {report.duration:.2f} s: {where} ({report.ticks} ticks, {report.overruns} overruns, "
-            f"{report.retries} retries)")
+    out.say(f"done in {report.duration:.2f} s: {where} ({cli_common.loop_counts(report)})")
     if not report.reached:
-        return out.finish(EXIT_NOT_REACHED, "; ".join(filter(None, [f"{label} not reached", arm.shortfall(report)])))
+        return out.finish(cli_common.EXIT_NOT_REACHED, "; ".join(filter(None, [f"{label} not reached", arm.shortfall(report)])))
     if not reached:
-        return out.finish(EXIT_NOT_REACHED, f"{label} not reached: tip error {err * 1000:.2f} mm "
+        return out.finish(cli_common.EXIT_NOT_REACHED, f"{label} not reached: tip error {err * 1000:.2f} mm "
                                             f"(tolerance {tolerance * 1000:.1f} mm)")
-    return EXIT_OK
+    return cli_common.EXIT_OK
 
 
 # ------------------------------------------------------------------ move --relative
-def cmd_move_relative(args: argparse.Namespace, out: _Out) -> int:
-    """The present tip (read from the bus, or the simulation's start) plus the offset, then ``move``."""
+def relative_to_absolute(args: argparse.Namespace, out: cli_common.Out) -> None:
+    """The present tip (read from the bus, or the simulation's start) plus the offset: X Y Z of ``args``."""
     if args.x is not None or args.y is not None or args.z is not None:
         raise ValueError("--relative moves from the present tip: leave out X Y Z")
-    arm = _load(args)
+    arm = cli_common.arm_from(args)
     arm.require_driven_chain()
     frame: poses.Frame = "tool" if args.tool else "base"
     port = args.port or arm.user.settings.port
@@ -209,22 +188,52 @@ def cmd_move_relative(args: argparse.Namespace, out: _Out) -> int:
     # driver's warnings wait for the move's own open so each is said once
     with arm.open_bus(port, exit_policy=ExitPolicy.HOLD) as bus:
         q = bus.read_positions()
-        _refuse_uncalibrated(arm, bus, q)
+        cli_common.refuse_uncalibrated(arm, bus, q)
     p_start, p_target = poses.relative_target(arm, q, args.relative, frame)
     out.data.update(relative=list(map(float, args.relative)), frame=frame, start_tip=p_start)
-    out.say(f"{arm.config.name}: the tip is at {_vec(p_start)} m; {_vec(args.relative)} m along the "
+    out.say(f"{arm.config.name}: the tip is at {cli_common.vec(p_start)} m; {cli_common.vec(args.relative)} m along the "
             f"{'tool' if args.tool else 'base'} frame's axes")
     args.x, args.y, args.z = (float(v) for v in p_target)
     args.relative, args.tool = None, False  # now an absolute target
-    return cmd_move(args, out)
 
 
-def cmd_move_other(args: argparse.Namespace, out: _Out) -> int:
-    """``move`` with --joints or --relative (and their --deg / --tool)."""
+def check_move_options(args: argparse.Namespace) -> None:
+    """``move``'s --deg goes with --joints, --tool with --relative."""
     if args.deg and args.joints is None:
         raise ValueError("--deg gives --joints values in degrees: add --joints Q1 ... Qn")
     if args.tool and args.relative is None:
         raise ValueError("--tool gives the --relative offset in the tool frame: add --relative DX DY DZ")
-    if args.joints is not None:
-        return cmd_move_joints(args, out)
-    return cmd_move_relative(args, out)
+
+
+# ------------------------------------------------------------------ arguments
+def add_move_options(p: argparse.ArgumentParser) -> None:
+    """``move --joints`` / ``--relative``."""
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--joints", nargs="+", type=float, metavar="Q",
+                   help="a joint-space move: one value per servo joint in arm.toml order (gripper included) [rad, m on a slide]")
+    g.add_argument("--relative", nargs=3, type=float, metavar=("DX", "DY", "DZ"),
+                   help="move the tip by this much from where it is [m], along the base (world) axes")
+    p.add_argument("--deg", action="store_true", help="--joints values in deg (mm on a slide), as armctl where prints them")
+    p.add_argument("--tool", action="store_true", help="--relative along the tool (tip) frame's axes instead")
+
+
+def add_parsers(sub: argparse._SubParsersAction) -> None:
+    """``pose save|list|delete`` and ``go NAME``."""
+    p = sub.add_parser("pose", help="save, list or delete named poses (joint angles, gripper included)")
+    verbs = p.add_subparsers(dest="pose_command", metavar="{save,list,delete}", required=True, parser_class=cli_common.Parser)
+    q = verbs.add_parser("save", help="save the present joint angles as NAME (in the user config file)")
+    q.add_argument("name", metavar="NAME", help="a simple identifier, not a keyframe's name (home, rest)")
+    cli_common.add_common(q)
+    q = verbs.add_parser("list", help="the saved poses and the model's keyframes")
+    cli_common.add_common(q, port=False)
+    q = verbs.add_parser("delete", help="delete the saved pose NAME")
+    q.add_argument("name", metavar="NAME")
+    cli_common.add_common(q, port=False)
+    p.set_defaults(func=cmd_pose)
+
+    p = sub.add_parser("go", help="move to a saved pose or a keyframe of the model (joint space, move's checks)")
+    p.add_argument("name", metavar="NAME", help="a saved pose (armctl pose list) or a keyframe (home, rest)")
+    cli_common.add_common(p)
+    cli_common.add_speed(p)
+    cli_common.add_rate(p)
+    p.set_defaults(func=cmd_go)

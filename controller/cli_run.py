@@ -65,7 +65,7 @@ def _do(session: Any, step: prog.Step, default_speed: float) -> dict[str, Any]:
 
 def cmd_run(args: argparse.Namespace, out: Any) -> int:
     """``armctl run FILE.toml [--dry-run]``."""
-    from armctl.controller import cli
+    from armctl.controller import cli_common
     from armctl.controller.arm import Arm
     from armctl.controller.session import NotReachedError, Session
 
@@ -78,19 +78,19 @@ def cmd_run(args: argparse.Namespace, out: Any) -> int:
         arms = {a.name: Arm.load(a.arm, a.config) for a in program.arms}
         ports = {a.name: a.port for a in program.arms}
     else:
-        arms, ports = {"": cli._load(args)}, {"": args.port}
+        arms, ports = {"": cli_common.arm_from(args)}, {"": args.port}
         one = arms[""]
         if program.arm is not None and program.arm != one.config.name:
             raise ConfigError(f"{program.path} is written for the {program.arm}, not the {one.config.name}: "
                               f"run it with --arm {program.arm}")  # fmt: skip
-    rates = {name: cli._rate(args, arm) for name, arm in arms.items()}
+    rates = {name: cli_common.rate_from(args, arm) for name, arm in arms.items()}
     label = ", ".join(f"{name} {arm.config.name}" if name else arm.config.name for name, arm in arms.items())
     with contextlib.ExitStack() as stack:
-        buses = {name: stack.enter_context(cli._open_bus(arm, ports[name], out)) for name, arm in arms.items()}
+        buses = {name: stack.enter_context(cli_common.open_bus(arm, ports[name], out)) for name, arm in arms.items()}
         q0 = {}
         for name, bus in buses.items():
             q0[name] = bus.read_positions()
-            cli._refuse_uncalibrated(arms[name], bus, q0[name])
+            cli_common.refuse_uncalibrated(arms[name], bus, q0[name])
         planned = prog.plan(arms, program, q0)
         total = sum(p.duration for p in planned)
         if program.arms:

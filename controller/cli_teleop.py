@@ -15,33 +15,20 @@ from __future__ import annotations
 import argparse
 import math
 import threading
-from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 
-from armctl.controller import teleop
-from armctl.controller.cli import (
-    EXIT_OK,
-    _add_rate,
-    _load,
-    _open_bus,
-    _Out,
-    _rate,
-    _refuse_uncalibrated,
-    _sigint_event,
-    _vec,
-    _warn,
-)
+from armctl.controller import cli_common, teleop
 from armctl.drivers.base import ExitPolicy
 
 
-def add_teleop_command(sub: Any, common: Callable[..., None]) -> None:
+def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("teleop", help="a leader arm moved by hand (--leader PORT) drives this arm",
                        description="A leader arm moved by hand drives this arm (the follower): joint for joint "
                                    "when both are the same model, else by the leader's tip through the follower's IK.")
-    common(p)
-    _add_rate(p)
+    cli_common.add_common(p)
+    cli_common.add_rate(p)
     p.add_argument("--leader", required=True, metavar="PORT", help="serial port of the leader arm's bus")
     p.add_argument("--leader-arm", metavar="ARM", help="the leader's arm name or arm.toml (default: the follower's)")
     p.add_argument("--leader-config", metavar="FILE",
@@ -51,11 +38,11 @@ def add_teleop_command(sub: Any, common: Callable[..., None]) -> None:
     p.set_defaults(func=cmd_teleop)
 
 
-def cmd_teleop(args: argparse.Namespace, out: _Out) -> int:
+def cmd_teleop(args: argparse.Namespace, out: cli_common.Out) -> int:
     from armctl.controller.arm import Arm
 
-    follower = _load(args)
-    rate = _rate(args, follower)
+    follower = cli_common.arm_from(args)
+    rate = cli_common.rate_from(args, follower)
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
         raise ValueError(f"--duration must be a positive number of seconds, got {args.duration:g}")
     leader = Arm.load(args.leader_arm or args.arm or follower.config.name, args.leader_config)
@@ -63,22 +50,22 @@ def cmd_teleop(args: argparse.Namespace, out: _Out) -> int:
     port = args.port or follower.user.settings.port
     if port is not None and args.leader == port:
         raise ValueError(f"--leader {args.leader} is the follower's port too: give each arm its own bus")
-    stop = _sigint_event()
+    stop = cli_common.stop_event()
     if args.duration is not None:
         timer = threading.Timer(args.duration, stop.set)
         timer.daemon = True
     warned: set[str] = set()
 
     def on_held(h: Any) -> None:
-        if h.reason not in warned:  # once per kind: a leader held out of reach would warn every tick
+        if h.reason not in warned:  # once per kind: a leader held out of reach would warn every cycle
             warned.add(h.reason)
-            _warn(h.message)
+            cli_common.warn(h.message)
 
     with leader.open_bus(args.leader, exit_policy=ExitPolicy.TORQUE_OFF) as leader_bus:
         leader_bus.torque(False)  # moved by hand
-        _refuse_uncalibrated(leader, leader_bus, leader_bus.read_positions())
-        with _open_bus(follower, args.port, out) as bus:
-            _refuse_uncalibrated(follower, bus, bus.read_positions())
+        cli_common.refuse_uncalibrated(leader, leader_bus, leader_bus.read_positions())
+        with cli_common.open_bus(follower, args.port, out) as bus:
+            cli_common.refuse_uncalibrated(follower, bus, bus.read_positions())
             bus.torque(True)
             how = "joint for joint" if teleop.mirrored(leader, follower) else "by the leader's tip"
             out.say(f"{follower.config.name}: following the {leader.config.name} leader on {args.leader} {how}; "
@@ -95,6 +82,6 @@ def cmd_teleop(args: argparse.Namespace, out: _Out) -> int:
                     lag_median=lag, tip=tip, leader_tip=leader_tip, tip_distance=float(np.linalg.norm(tip - leader_tip)),
                     joints=dict(zip(follower.joint_names, q_end.tolist())), duration=report.move.duration,
                     overruns=report.move.overruns, retries=report.move.retries)
-    out.say(f"stopped after {report.move.duration:.1f} s: {report.targets} leader readings; tip at {_vec(tip)} m, "
-            f"{np.linalg.norm(tip - leader_tip) * 1000:.1f} mm from the leader's {_vec(leader_tip)} m; the arm holds there")
-    return EXIT_OK
+    out.say(f"stopped after {report.move.duration:.1f} s: {report.targets} leader readings; tip at {cli_common.vec(tip)} m, "
+            f"{np.linalg.norm(tip - leader_tip) * 1000:.1f} mm from the leader's {cli_common.vec(leader_tip)} m; the arm holds there")
+    return cli_common.EXIT_OK

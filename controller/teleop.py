@@ -37,6 +37,7 @@ import numpy as np
 from armctl.controller import gripper, loop
 from armctl.controller.arm import Arm, RefusedError, Target
 from armctl.controller.follow import FollowReport, Follower, Held, _Inbox
+from armctl.controller.loop_types import Cycle
 from armctl.drivers.base import ServoBus
 
 
@@ -84,12 +85,12 @@ class Teleop(Follower):
     def _goal_for(self, number: int, arrived: float) -> None:
         self.lag.append(time.monotonic() - arrived)
 
-    def tick(self, t: loop.Tick) -> None:
-        """The loop's ``on_tick``: the follower's measured joints (the jaw's force bound needs them)."""
+    def cycle(self, t: Cycle) -> None:
+        """The loop's ``on_cycle``: the follower's measured joints (the jaw's force bound needs them)."""
         self._measured = t.measured
 
     def _take_target(self, t: float) -> None:
-        """The newest reading, one a tick: mirrored, or the leader's tip by IK warm from the commanded pose
+        """The newest reading, one a cycle: mirrored, or the leader's tip by IK warm from the commanded pose
         (the tool axis too where the follower can point it so, else the position alone; a tip out of reach
         heads for the closest pose the warm solve found, reported as ``Held``)."""
         newest = self.inbox.take()
@@ -194,7 +195,7 @@ def teleop(
     *,
     rate_hz: float = 100.0,
     stop_event: threading.Event | None = None,
-    on_tick: Callable[[loop.Tick], None] | None = None,
+    on_cycle: Callable[[Cycle], None] | None = None,
     on_held: Callable[[Held], None] | None = None,
 ) -> tuple[FollowReport, Teleop]:
     """Drive the follower (``bus`` open, torque on) from the leader (``leader_bus`` open, torque off) until
@@ -209,22 +210,22 @@ def teleop(
     source = Teleop(leader, follower, inbox, period=period)
     source.on_held = on_held
     q = bus.read_positions()
-    follower.solve(Target(follower.tip_pose(q)[:3, 3]), follower.chain_q(q), warm=True)  # caches: not in a tick
+    follower.solve(Target(follower.tip_pose(q)[:3, 3]), follower.chain_q(q), warm=True)  # caches: not in a cycle
 
     def tip_distance(q: np.ndarray) -> float:
         return float(np.linalg.norm(follower.tip_pose(q)[:3, 3] - follower.tip_pose(source.goal)[:3, 3]))
 
-    def tick(t: loop.Tick) -> None:
-        source.tick(t)
-        if on_tick is not None:
-            on_tick(t)
+    def cycle(t: Cycle) -> None:
+        source.cycle(t)
+        if on_cycle is not None:
+            on_cycle(t)
 
     keep = follower.off_chain.copy()
     if source._jaws is not None:
         keep[source._jaws.follower_index] = False  # the gripper follows the leader's
     try:
         report = loop.run_online(bus, source, rate_hz=rate_hz, goal_offset=follower.sag_offset,
-                                 tip_distance=tip_distance, on_tick=tick, stop_event=stop, keep_held=keep)
+                                 tip_distance=tip_distance, on_cycle=cycle, stop_event=stop, keep_held=keep)
     finally:
         reader_stop.set()
     if inbox.error is not None:
