@@ -165,6 +165,7 @@ class Arm:
             self.chain = Chain.from_mjcf(config.mjcf, config.tip, config.base or None)
         except ModelError as e:
             raise ModelError(f"{config.path}: {e}") from e
+        self.solver = ik.Solver(self.chain)  # the chain's IK state, kept for every solve of this arm
         names = list(config.joint_names)
         missing = [j for j in self.chain.joint_names if j not in names]
         self.kinematic_only = tuple(missing)
@@ -308,7 +309,7 @@ class Arm:
         res: ik.IKResult | None = None
         for limits in ((lower + margin, upper - margin), (lower, upper)):
             for mode, goal, axis in tries:
-                res = ik.solve(self.chain, goal, q0, mode=mode, axis=axis, limits=limits, **common)  # type: ignore[arg-type]
+                res = self.solver.solve(goal, q0, mode=mode, axis=axis, limits=limits, **common)  # type: ignore[arg-type]
                 if res.success:
                     return res, mode
         assert res is not None
@@ -457,12 +458,12 @@ class Arm:
         def solve_waypoint(X: np.ndarray, q_prev: np.ndarray) -> _BusResult:
             qc = self.chain_q(q_prev)
             if mode == "pose":
-                r = ik.solve(self.chain, X, qc, mode="pose", **kw)
+                r = self.solver.solve(X, qc, mode="pose", **kw)
             elif mode == "axis":
-                r = ik.solve(self.chain, X[:3, 3], qc, mode="axis", axis=X[:3, :3] @ tool, **kw)
+                r = self.solver.solve(X[:3, 3], qc, mode="axis", axis=X[:3, :3] @ tool, **kw)
             else:  # a position line hands over points p_WT, shape (3,), not poses
                 p = X[:3, 3] if np.ndim(X) == 2 else X
-                r = ik.solve(self.chain, p, qc, mode="position", **kw)
+                r = self.solver.solve(p, qc, mode="position", **kw)
             return _BusResult(self.bus_q(r.q, q_prev), r.success, r.position_error)
 
         return trajectory.plan_line(
@@ -508,8 +509,8 @@ class Arm:
 
     def closest_distance(self, target: Target, q_seed: np.ndarray) -> float:
         """Distance [m] from the target position to the closest reachable tip position."""
-        res = ik.solve(
-            self.chain, _within_reach_of_numbers(target).position, q_seed, mode="position", timeout=_IK_TIMEOUT,
+        res = self.solver.solve(
+            _within_reach_of_numbers(target).position, q_seed, mode="position", timeout=_IK_TIMEOUT,
             solutions=_IK_SOLUTIONS,
         )
         return float(res.position_error)

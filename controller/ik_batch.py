@@ -1,7 +1,10 @@
-"""Many IK targets at once: ``solve_many``, the numerical solver of ``controller.ik`` vectorised over targets.
+"""Many IK targets at once: the numerical solver of ``controller.ik`` vectorised over targets.
+
+``controller.ik.solve_many`` (and ``Solver.solve_many``) is the entry point: it checks the arguments
+here (``parse``) and runs ``solve_batch`` with the chain's batched kernel and lookup table.
 
 The same method as ``ik.solve`` (errors and Jacobian rows of ``controller.residuals``, a damped
-least-squares step with damping ``ik._MU`` times the squared error, the step clamped to the largest joint
+least-squares step with damping ``MU`` times the squared error, the step clamped to the largest joint
 motion, coordinates it would carry past a limit pinned there and the step solved again for the others,
 the step halved while the error grows, restarts from the chain's lookup table nearest to each target
 first, then random ones), run for all targets still searching in one batch per iteration: the chain's
@@ -10,23 +13,23 @@ configurations instead of once per target over floats, and the normal equations 
 solved in one ``numpy.linalg.solve``.
 
 Chains with ball joints (whose rotation-vector terms branch per value) are solved target by target
-with ``ik.solve``.
+with ``ik.solve`` instead (by ``controller.ik.Solver.solve_many``).
 """
 
 from __future__ import annotations
 
 import math
-import weakref
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from armctl.controller import ik, seeds
+from armctl.controller import seeds
+from armctl.controller.descent import ACTIVE_ROUNDS, HALVINGS, LAMBDA0, MU, NEAR, SLOW, SLOW_RUN, STATIONARY
 from armctl.controller.kinematics import Chain, JointKind
 
-__all__ = ["BatchResult", "solve_many"]
+__all__ = ["BatchResult", "Kernel", "compile_kernel", "parse", "solve_batch"]
 
 _CHUNK = 16384  # targets per batch (bounds the memory of one iteration: about 1 kB per target)
 _FREE_HINGE = math.pi  # random restarts of an unlimited hinge within +-this [rad] ...
@@ -50,24 +53,21 @@ class BatchResult:
     restarts: NDArray[np.int64]
 
 
-_KERNELS: weakref.WeakKeyDictionary[Chain, Callable[..., tuple]] = weakref.WeakKeyDictionary()
+Kernel = Callable[[list[NDArray[np.float64]]], tuple]
 
 
-def _kernel(chain: Chain) -> Callable[..., tuple]:
-    """The chain's ``fkjac`` kernel compiled over numpy arrays: q as n arrays of shape (m,)."""
-    fn = _KERNELS.get(chain)
-    if fn is None:
-        namespace: dict[str, object] = {"cos": np.cos, "sin": np.sin}
-        exec(compile(chain.source, f"<batched chain {'+'.join(chain.tips)}>", "exec"), namespace)
-        fn = namespace["fkjac"]  # type: ignore[assignment]
-        _KERNELS[chain] = fn  # type: ignore[assignment]
-    return fn  # type: ignore[return-value]
+def compile_kernel(chain: Chain) -> Kernel:
+    """The chain's ``fkjac`` kernel compiled over numpy arrays: q as n arrays of shape (m,)
+    (a ``controller.ik.Solver`` compiles it once and keeps it)."""
+    namespace: dict[str, object] = {"cos": np.cos, "sin": np.sin}
+    exec(compile(chain.source, f"<batched chain {'+'.join(chain.tips)}>", "exec"), namespace)
+    return namespace["fkjac"]  # type: ignore[return-value]
 
 
-def _evaluate(chain: Chain, tip: int, q: NDArray[np.float64]) -> tuple[NDArray, NDArray, NDArray]:
+def _evaluate(kernel: Kernel, tip: int, q: NDArray[np.float64]) -> tuple[NDArray, NDArray, NDArray]:
     """R_BE (m, 3, 3), p_BE (m, 3) and the Jacobian (m, 6, n) of configurations q (m, n)."""
     m, n = q.shape
-    P, J = _kernel(chain)(list(q.T))[tip]
+    P, J = kernel(list(q.T))[tip]
     pose = np.empty((m, 12))
     for k, v in enumerate(P):  # the kernel's constant entries are floats: assignment broadcasts them
         pose[:, k] = v
@@ -159,33 +159,11 @@ def _targets(chain: Chain, targets: ArrayLike, mode: str, axis: ArrayLike | None
     return p, None
 
 
-def solve_many(
-    chain: Chain,
-    targets: ArrayLike,
-    q0: ArrayLike | None = None,
-    *,
-    mode: ik.Mode = "position",
-    tip: str | None = None,
-    axis: ArrayLike | None = None,
-    tool_axis: ArrayLike = (0.0, 0.0, 1.0),
-    position_tolerance: float = 1e-6,
-    orientation_tolerance: float = 1e-6,
-    max_iterations: int = 60,
-    max_restarts: int = 64,
-    seed: int = 0,
-    limits: tuple[ArrayLike, ArrayLike] | None = None,
-) -> BatchResult:
-    """Joint coordinates putting the chain's tip on each of ``targets``, solved together.
-
-    targets: positions p_BT, shape (M, 3) [m] (modes "position" and "axis"), or poses X_BT, shape
-        (M, 4, 4). q0: the seed, shape (n,) for all or (M, n) per target (default the middle of the
-        limits); among solutions the one the descent from it finds is kept, as in ``ik.solve``.
-    mode, axis (direction (3,) or (M, 3), B frame), tool_axis, position_tolerance [m],
-        orientation_tolerance [rad], max_iterations (per attempt), seed, limits: as ``ik.solve``.
-    max_restarts: attempts after the seed per target (the lookup table's nearest first, then random).
-
-    Deterministic (no time budget). Raises ValueError for malformed input.
-    """
+def parse(chain: Chain, targets: ArrayLike, q0: ArrayLike | None, mode: str, axis: ArrayLike | None,
+          tool_axis: ArrayLike) -> tuple[NDArray, NDArray | None, NDArray, NDArray]:  # fmt: skip
+    """Checked arrays of ``controller.ik.Solver.solve_many``'s arguments: target positions (M, 3),
+    rotations (M, 3, 3) (pose) or directions (M, 3) (axis) or None, the unit tool axis (3,) and the
+    seeds (M, n). Raises ValueError for malformed input."""
     if mode not in ("pose", "position", "axis"):
         raise ValueError(f"mode must be 'pose', 'position' or 'axis'; got {mode!r}")
     tool = np.asarray(tool_axis, dtype=float).reshape(3)
@@ -198,23 +176,28 @@ def solve_many(
         seeds_q = np.broadcast_to(np.asarray(q0, dtype=float), (M, n)).copy() if np.ndim(q0) == 1 else np.asarray(q0, float)
         if seeds_q.shape != (M, n):
             raise ValueError(f"q0 must have shape ({n},) or ({M}, {n}); got {np.shape(q0)}")
-    if any(j.kind is JointKind.BALL for j in chain.joints):
-        return _one_by_one(chain, goal_p, goal_r, seeds_q, mode, tip, tool, position_tolerance, orientation_tolerance,
-                           max_iterations, max_restarts, seed, limits)  # fmt: skip
-    tip_index = chain.tip_index(tip) if tip is not None else 0
+    return goal_p, goal_r, tool, seeds_q
+
+
+def solve_batch(chain: Chain, kernel: Kernel, table: seeds.Table, max_step: NDArray, tip_index: int, mode: str,
+                goal_p: NDArray, goal_r: NDArray | None, tool: NDArray, seeds_q: NDArray,
+                limits: tuple[ArrayLike, ArrayLike] | None, position_tolerance: float, orientation_tolerance: float,
+                max_iterations: int, max_restarts: int, seed: int) -> BatchResult:  # fmt: skip
+    """The vectorised solve of the arrays ``parse`` returns, in chunks of ``_CHUNK`` targets, with
+    the chain's batched ``kernel``, lookup ``table`` and largest step per coordinate ``max_step``
+    (a chain without ball joints)."""
+    M, n = len(goal_p), chain.n
     lower, upper = chain.lower.copy(), chain.upper.copy()
     if limits is not None:
         lower = np.maximum(lower, np.asarray(limits[0], dtype=float))
         upper = np.minimum(upper, np.asarray(limits[1], dtype=float))
-    data = ik._chain_data(chain)
-    max_step = np.array(data.max_step)
     q_out = np.empty((M, n))
     results = [np.empty(M, bool), np.empty(M), np.empty(M), np.zeros(M, np.int64), np.zeros(M, np.int64)]
     rng = np.random.default_rng(seed)
     for a in range(0, M, _CHUNK):
         b = min(M, a + _CHUNK)
-        out = _solve_chunk(chain, tip_index, mode, goal_p[a:b], None if goal_r is None else goal_r[a:b], tool,
-                           np.clip(seeds_q[a:b], lower, upper), lower, upper, max_step, position_tolerance,
+        out = _solve_chunk(chain, kernel, table, tip_index, mode, goal_p[a:b], None if goal_r is None else goal_r[a:b],
+                           tool, np.clip(seeds_q[a:b], lower, upper), lower, upper, max_step, position_tolerance,
                            orientation_tolerance, max_iterations, max_restarts, rng)  # fmt: skip
         q_out[a:b] = out[0]
         for r, v in zip(results, out[1:]):
@@ -222,11 +205,10 @@ def solve_many(
     return BatchResult(q_out, *results)  # type: ignore[arg-type]
 
 
-def _table_seeds(chain: Chain, tip: int, mode: str, goal_p: NDArray, goal_r: NDArray | None, tool: NDArray,
+def _table_seeds(table: seeds.Table, tip: int, mode: str, goal_p: NDArray, goal_r: NDArray | None, tool: NDArray,
                  count: int) -> NDArray:  # fmt: skip
     """The lookup table's ``count`` configurations nearest each target, nearest first: (m, count, n)
     (``seeds.nearest``, for many targets)."""
-    table = seeds.prepare(chain)
     k2 = 1.0 / (table.reach * table.reach)
     w = np.zeros((len(goal_p), 13))
     w[:, :3] = -2.0 * k2 * goal_p
@@ -248,8 +230,8 @@ def _random(chain: Chain, lower: NDArray, upper: NDArray, rng: np.random.Generat
     return lo + rng.random((m, len(lo))) * (hi - lo)
 
 
-def _solve_chunk(chain: Chain, tip: int, mode: str, goal_p: NDArray, goal_r: NDArray | None, tool: NDArray,
-                 q: NDArray, lower: NDArray, upper: NDArray, max_step: NDArray, tol_p: float, tol_r: float,
+def _solve_chunk(chain: Chain, kernel: Kernel, lookup: seeds.Table, tip: int, mode: str, goal_p: NDArray,
+                 goal_r: NDArray | None, tool: NDArray, q: NDArray, lower: NDArray, upper: NDArray, max_step: NDArray, tol_p: float, tol_r: float,
                  max_it: int, max_restarts: int, rng: np.random.Generator) -> tuple[NDArray, ...]:  # fmt: skip
     m = len(goal_p)
     nearest = min(seeds.NEAREST, max_restarts)
@@ -264,7 +246,7 @@ def _solve_chunk(chain: Chain, tip: int, mode: str, goal_p: NDArray, goal_r: NDA
     cur = q.copy()
 
     def evaluate(idx: NDArray, qs: NDArray) -> tuple[NDArray, ...]:
-        R, p, jac = _evaluate(chain, tip, qs)
+        R, p, jac = _evaluate(kernel, tip, qs)
         e, rows, pe, re = _errors(mode, R, p, jac, goal_p[idx], None if goal_r is None else goal_r[idx], tool)
         return e, rows, np.einsum("mk,mk->m", e, e), pe, re
 
@@ -280,7 +262,7 @@ def _solve_chunk(chain: Chain, tip: int, mode: str, goal_p: NDArray, goal_r: NDA
         ok = (pe <= tol_p) & (re <= tol_r)
         best_q[active[ok]], best_pe[active[ok]], best_re[active[ok]] = cur[ok], pe[ok], re[ok]
         done[active[ok]] = True
-        ended = ok | (it[active] >= max_it) | (slow[active] >= ik._SLOW_RUN)
+        ended = ok | (it[active] >= max_it) | (slow[active] >= SLOW_RUN)
         # an attempt that ended unconverged restarts from the table, then at random, while restarts remain
         again = ended & ~ok & (restarts[active] < max_restarts)
         if again.any():
@@ -289,7 +271,7 @@ def _solve_chunk(chain: Chain, tip: int, mode: str, goal_p: NDArray, goal_r: NDA
             fresh = _random(chain, lower, upper, rng, len(ia))
             first = ia[k == 0]
             if first.size and nearest:
-                table[first] = _table_seeds(chain, tip, mode, goal_p[first], None if goal_r is None else goal_r[first],
+                table[first] = _table_seeds(lookup, tip, mode, goal_p[first], None if goal_r is None else goal_r[first],
                                             tool, nearest)  # fmt: skip
             from_table = k < nearest
             fresh[from_table] = table[ia[from_table], k[from_table]]
@@ -304,11 +286,11 @@ def _solve_chunk(chain: Chain, tip: int, mode: str, goal_p: NDArray, goal_r: NDA
         if not active.size:
             break
         # one damped least-squares iteration for every target still searching
-        lam = ik._MU * cost + max(ik._LAMBDA0, 1e-12)
+        lam = MU * cost + max(LAMBDA0, 1e-12)
         dq = _damped_step(rows, e, lam)
         scale = np.max(np.abs(dq) / max_step, axis=1)
         alpha = np.where(scale > 1.0, 1.0 / np.maximum(scale, 1e-300), 1.0)
-        for _ in range(ik._ACTIVE_ROUNDS - 1):  # pin the coordinates the step carries past a limit, solve again
+        for _ in range(ACTIVE_ROUNDS - 1):  # pin the coordinates the step carries past a limit, solve again
             y = cur + alpha[:, None] * dq
             hit = (y < lower) | (y > upper)
             if not hit.any():
@@ -321,10 +303,10 @@ def _solve_chunk(chain: Chain, tip: int, mode: str, goal_p: NDArray, goal_r: NDA
             dq = np.where(hit, dq_pin, _damped_step(rows_free, e_free, lam))
         it[active] += 1
         iterations[active] += 1
-        # halve the step while the cost grows (``ik._HALVINGS`` times); no descent ends the attempt
+        # halve the step while the cost grows (``HALVINGS`` times); no descent ends the attempt
         trial_q = np.clip(cur + alpha[:, None] * dq, lower, upper)
         et, rowst, costt, pet, ret = evaluate(active, trial_q)
-        for _ in range(ik._HALVINGS):
+        for _ in range(HALVINGS):
             worse = costt >= cost
             if not worse.any():
                 break
@@ -333,35 +315,11 @@ def _solve_chunk(chain: Chain, tip: int, mode: str, goal_p: NDArray, goal_r: NDA
             ew, roww, costw, pew, rew = evaluate(active[worse], trial_q[worse])
             et[worse], rowst[worse], costt[worse], pet[worse], ret[worse] = ew, roww, costw, pew, rew
         descent = costt < cost
-        slow[active] = np.where(descent & ~((costt > ik._SLOW * cost) & (costt > ik._NEAR)), 0, slow[active] + 1)
-        stuck = ~descent | (alpha * np.max(np.abs(dq), axis=1) < ik._STATIONARY)
-        slow[active[stuck]] = ik._SLOW_RUN  # a local minimum: the attempt ends
+        slow[active] = np.where(descent & ~((costt > SLOW * cost) & (costt > NEAR)), 0, slow[active] + 1)
+        stuck = ~descent | (alpha * np.max(np.abs(dq), axis=1) < STATIONARY)
+        slow[active[stuck]] = SLOW_RUN  # a local minimum: the attempt ends
         cur = np.where(descent[:, None], trial_q, cur)
         e = np.where(descent[:, None], et, e)
         rows = np.where(descent[:, None, None], rowst, rows)
         cost, pe, re = np.where(descent, costt, cost), np.where(descent, pet, pe), np.where(descent, ret, re)
     return best_q, done, best_pe, best_re, iterations, restarts
-
-
-def _one_by_one(chain: Chain, goal_p: NDArray, goal_r: NDArray | None, seeds_q: NDArray, mode: str, tip: str | None,
-                tool: NDArray, tol_p: float, tol_r: float, max_it: int, max_restarts: int, seed: int,
-                limits: tuple[ArrayLike, ArrayLike] | None) -> BatchResult:  # fmt: skip
-    out = []
-    for i in range(len(goal_p)):
-        if mode == "pose":
-            X = np.eye(4)
-            X[:3, :3], X[:3, 3] = goal_r[i], goal_p[i]  # type: ignore[index]
-            task = ik.Task(X, tip, "pose")
-        else:
-            task = ik.Task(goal_p[i], tip, mode, None if goal_r is None else goal_r[i], tool)  # type: ignore[arg-type]
-        out.append(ik.solve(chain, [task], seeds_q[i], position_tolerance=tol_p, orientation_tolerance=tol_r,
-                            max_iterations=max_it, max_restarts=max_restarts, timeout=None, seed=seed + i,
-                            limits=limits))  # fmt: skip
-    return BatchResult(
-        np.array([r.q for r in out]).reshape(len(out), chain.n),
-        np.array([r.success for r in out], bool),
-        np.array([r.position_error for r in out]),
-        np.array([r.orientation_error for r in out]),
-        np.array([r.iterations for r in out], np.int64),
-        np.array([r.restarts for r in out], np.int64),
-    )

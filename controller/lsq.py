@@ -13,17 +13,17 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-__all__ = ["SVD_DAMP", "SVD_EPS", "Solver", "normal_solver", "svd_step"]
+__all__ = ["SVD_DAMP", "SVD_EPS", "NormalStep", "normal_solver", "svd_step"]
 
 SVD_EPS = 1e-2  # singular values below this fraction of the largest one are damped ...
 SVD_DAMP = 1e-1  # ... with up to this fraction of the largest one
 
 #: f(rows, e, lam) -> (dq, smallest/largest Cholesky pivot) or None when a pivot is not positive.
-Solver = Callable[[Sequence[tuple[float, ...]], Sequence[float], float], "tuple[tuple[float, ...], float] | None"]
-_SOLVERS: dict[tuple[int, int], Solver] = {}
+NormalStep = Callable[[Sequence[tuple[float, ...]], Sequence[float], float], "tuple[tuple[float, ...], float] | None"]
+_SOLVERS: dict[tuple[int, int], NormalStep] = {}
 
 
-def normal_solver(m: int, n: int) -> Solver:
+def normal_solver(m: int, n: int) -> NormalStep:
     """Unrolled damped least squares for m rows of n columns: f(rows, e, lam) -> (dq, pivot ratio) | None.
 
     Solves (J J^T + lam I) y = e, dq = J^T y when m <= n, else (J^T J + lam I) dq = J^T e

@@ -15,7 +15,7 @@ B-aligned like the chain's Jacobian, so ``J dq = e`` is the Newton step:
 An ``Evaluation`` is (errors, Jacobian rows, cost = sum of squared errors,
 position error [m], angle error [rad]). ``evaluator(chain, goals)`` returns
 f(q) -> Evaluation; for one unweighted goal it is a kernel generated per chain,
-tip and mode (``controller.codegen``): forward kinematics, Jacobian and the
+tip and mode (kept by the caller: a ``controller.ik.Solver`` owns its chain's) (``controller.codegen``): forward kinematics, Jacobian and the
 error in one straight-line function, with the model's zero terms folded away.
 """
 
@@ -24,14 +24,13 @@ from __future__ import annotations
 import functools
 import math
 import operator
-import weakref
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, MutableMapping, Sequence
 from dataclasses import dataclass
 
 from armctl.controller.codegen import Emitter, fmt, prune
 from armctl.controller.kinematics import Chain, rotvec_terms
 
-__all__ = ["Evaluation", "Goal", "axis_frame", "evaluator", "log_rotation"]
+__all__ = ["Evaluation", "Goal", "axis_frame", "evaluator", "fused", "fused_source", "log_rotation"]
 
 Evaluation = tuple[list[float], Sequence[tuple[float, ...]], float, float, float]
 
@@ -128,14 +127,19 @@ def _axis_rows(g: Goal, out: tuple) -> Evaluation:
 _ROW_FUNCTIONS = {"pose": _pose_rows, "position": _position_rows, "axis": _axis_rows}
 
 
-def evaluator(chain: Chain, goals: Sequence[Goal]) -> Callable[[Sequence[float]], Evaluation]:
+def evaluator(chain: Chain, goals: Sequence[Goal],
+              kernels: MutableMapping[tuple[int, str], Callable[..., Evaluation]]) -> Callable[[Sequence[float]], Evaluation]:  # fmt: skip
     """f(q) -> (weighted errors, weighted rows, cost, max position error [m], max angle [rad]).
 
-    One unweighted goal (the common case) runs a kernel generated for the chain, tip and mode;
+    One unweighted goal (the common case) runs a kernel generated for the chain, tip and mode,
+    kept in ``kernels`` (by (tip, mode); the caller's, a ``controller.ik.Solver``'s, cache);
     several goals or weights combine the chain's ``kernel_fkjac`` with the functions above."""
     if len(goals) == 1 and goals[0].w is None:
         g = goals[0]
-        return functools.partial(_fused(chain, g.tip, g.mode), g.p + g.tool + g.R)
+        kernel = kernels.get((g.tip, g.mode))
+        if kernel is None:
+            kernel = kernels[g.tip, g.mode] = fused(chain, g.tip, g.mode)
+        return functools.partial(kernel, g.p + g.tool + g.R)
     fkjac = chain.kernel_fkjac
 
     def several(q: Sequence[float]) -> Evaluation:
@@ -163,19 +167,14 @@ def evaluator(chain: Chain, goals: Sequence[Goal]) -> Callable[[Sequence[float]]
 
 
 # ---- generated kernels ------------------------------------------------------------------------
-_FUSED: weakref.WeakKeyDictionary[Chain, dict[tuple[int, str], Callable[..., Evaluation]]] = weakref.WeakKeyDictionary()
-
-
-def _fused(chain: Chain, tip: int, mode: str) -> Callable[..., Evaluation]:
-    """f(g, q) -> Evaluation for one tip and mode, g = p_BT + tool axis + (R_BT row-major or d)."""
-    kernels = _FUSED.setdefault(chain, {})
-    if (tip, mode) not in kernels:
-        source = fused_source(chain, tip, mode)
-        namespace: dict[str, object] = {"cos": math.cos, "sin": math.sin, "sqrt": math.sqrt, "log_rotation": log_rotation,
-                                        "axis_frame": axis_frame, "rotvec_terms": rotvec_terms}  # fmt: skip
-        exec(compile(source, f"<residual {mode} {chain.tips[tip]}>", "exec"), namespace)
-        kernels[tip, mode] = namespace["evaluate"]  # type: ignore[assignment]
-    return kernels[tip, mode]
+def fused(chain: Chain, tip: int, mode: str) -> Callable[..., Evaluation]:
+    """f(g, q) -> Evaluation for one tip and mode, g = p_BT + tool axis + (R_BT row-major or d),
+    compiled from ``fused_source`` (a millisecond or so: keep it, as ``evaluator`` does)."""
+    source = fused_source(chain, tip, mode)
+    namespace: dict[str, object] = {"cos": math.cos, "sin": math.sin, "sqrt": math.sqrt, "log_rotation": log_rotation,
+                                    "axis_frame": axis_frame, "rotvec_terms": rotvec_terms}  # fmt: skip
+    exec(compile(source, f"<residual {mode} {chain.tips[tip]}>", "exec"), namespace)
+    return namespace["evaluate"]  # type: ignore[return-value]
 
 
 def fused_source(chain: Chain, tip: int, mode: str) -> str:

@@ -1,8 +1,9 @@
 """Restart configurations for the IK: a coarse lookup table per chain.
 
 When the descent from the caller's seed fails, the solver restarts from
-configurations whose tip is near the target: once per chain (lazily, then
-cached; ``controller.ik.solve`` builds it before its clock starts) ``TABLE_SIZE`` configurations are drawn within the limits from a fixed
+configurations whose tip is near the target: once per chain (``build``; a
+``controller.ik.Solver`` builds it before its clock starts and keeps it)
+``TABLE_SIZE`` configurations are drawn within the limits from a fixed
 RNG and their tip poses stored; for a target, the ``NEAREST`` of them closest in
 task space come first, nearest first. The distance adds the squared position
 error relative to the chain's reach and, in modes "pose" and "axis", a
@@ -12,7 +13,6 @@ rotation term (2 (1 - cos angle) ~ angle^2 [rad^2]) weighted by
 
 from __future__ import annotations
 
-import weakref
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 from armctl.controller.kinematics import Chain
 from armctl.controller.residuals import Goal
 
-__all__ = ["NEAREST", "ROTATION_WEIGHT", "TABLE_SIZE", "nearest", "prepare"]
+__all__ = ["NEAREST", "ROTATION_WEIGHT", "TABLE_SIZE", "Table", "build", "nearest"]
 
 TABLE_SIZE = 1024  # configurations per chain
 NEAREST = 32  # restarts taken from the table, before random ones
@@ -31,36 +31,30 @@ _TABLE_SEED = 20240
 
 
 @dataclass(frozen=True)
-class _Table:
+class Table:
+    """A chain's lookup table of configurations and their tip poses."""
+
     q: NDArray[np.float64]  # configurations, shape (M, n)
     features: NDArray[np.float64]  # per tip (p_BE [m], R_BE row-major, |p_BE|^2 [m^2]), shape (tips, M, 13)
     reach: float  # largest |p_BE| in the table [m] (a length scale for the distance)
 
 
-_TABLES: weakref.WeakKeyDictionary[Chain, _Table] = weakref.WeakKeyDictionary()
+def build(chain: Chain) -> Table:
+    """The chain's table (a few milliseconds: a ``controller.ik.Solver`` builds it once and keeps it)."""
+    rng = np.random.default_rng(_TABLE_SEED)
+    q = chain.random(rng, TABLE_SIZE)
+    poses = np.array([chain.kernel_fk(row) for row in q.tolist()]).transpose(1, 0, 2)  # (tips, M, 12)
+    p = poses[:, :, 9:]
+    reach = float(np.max(np.linalg.norm(p, axis=2)))
+    features = np.concatenate([p, poses[:, :, :9], np.einsum("tmi,tmi->tm", p, p)[:, :, None]], axis=2)
+    return Table(q, np.ascontiguousarray(features), reach if reach > 0.0 else 1.0)
 
 
-def prepare(chain: Chain) -> _Table:
-    """The chain's table, built on the first call (a few milliseconds) and cached."""
-    table = _TABLES.get(chain)
-    if table is None:
-        rng = np.random.default_rng(_TABLE_SEED)
-        q = chain.random(rng, TABLE_SIZE)
-        poses = np.array([chain.kernel_fk(row) for row in q.tolist()]).transpose(1, 0, 2)  # (tips, M, 12)
-        p = poses[:, :, 9:]
-        reach = float(np.max(np.linalg.norm(p, axis=2)))
-        features = np.concatenate([p, poses[:, :, :9], np.einsum("tmi,tmi->tm", p, p)[:, :, None]], axis=2)
-        table = _Table(q, np.ascontiguousarray(features), reach if reach > 0.0 else 1.0)
-        _TABLES[chain] = table
-    return table
-
-
-def nearest(chain: Chain, goals: Sequence[Goal]) -> list[list[float]]:
+def nearest(table: Table, goals: Sequence[Goal]) -> list[list[float]]:
     """The table's configurations nearest to the goal in task space, nearest first (none for
     several goals)."""
     if len(goals) != 1:
         return []
-    table = prepare(chain)
     g = goals[0]
     # The distance less its constant part (which does not change the order), as one product with
     # the features: |p_BE - p_BT|^2 = |p_BE|^2 - 2 p_BE . p_BT + const; in mode "pose"

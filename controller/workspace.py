@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 import mujoco
 import numpy as np
 
-from armctl.controller import checks, ik_batch, seeds
+from armctl.controller import checks
 
 if TYPE_CHECKING:
     from armctl.controller.arm import Arm
@@ -56,7 +56,7 @@ class Slice:
 
 def reach(arm: "Arm") -> float:
     """The farthest the tip gets from the base [m], over the chain's lookup table."""
-    return seeds.prepare(arm.chain).reach
+    return arm.solver.table.reach
 
 
 def _grid(lo: float, hi: float, step: float) -> np.ndarray:
@@ -102,20 +102,20 @@ def _status(arm: "Arm", points: np.ndarray, axis: np.ndarray | None, rotation: n
     if rotation is not None:
         X = np.broadcast_to(np.eye(4), (len(p), 4, 4)).copy()
         X[:, :3, :3], X[:, :3, 3] = rotation, p
-        res = ik_batch.solve_many(arm.chain, X, mode="pose", **common)
+        res = arm.solver.solve_many(X, mode="pose", **common)
         q, ok = res.q, res.success
     elif axis is not None:
-        res = ik_batch.solve_many(arm.chain, p, mode="axis", axis=axis, **common)
+        res = arm.solver.solve_many(p, mode="axis", axis=axis, **common)
         q, ok = res.q, res.success
     else:
         if arm.config.ik_mode == "axis":
             directions = np.array([arm._approach(x) for x in p])
-            res = ik_batch.solve_many(arm.chain, p, mode="axis", axis=directions, **common)
+            res = arm.solver.solve_many(p, mode="axis", axis=directions, **common)
         else:
-            res = ik_batch.solve_many(arm.chain, p, mode="position", **common)
+            res = arm.solver.solve_many(p, mode="position", **common)
         q, ok = res.q.copy(), res.success.copy()
         if arm.config.ik_mode == "axis" and (~ok).any():  # move falls back to the position alone
-            rest = ik_batch.solve_many(arm.chain, p[~ok], mode="position", **common)
+            rest = arm.solver.solve_many(p[~ok], mode="position", **common)
             q[~ok], ok[~ok] = rest.q, rest.success
     home = arm.config.keyframe(arm.config.home)
     model = arm.chain.model

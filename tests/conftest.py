@@ -8,9 +8,14 @@ tests that need them skip cleanly where neither exists.
 from __future__ import annotations
 
 import os
+import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
+
+from armctl import models
+from armctl.controller.kinematics import Chain
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -37,6 +42,33 @@ def shared_arms() -> Path:
     if path is None:
         pytest.skip("external arm models not found (set ARMCTL_SHARED_ARMS or place them in ../shared/arms)")
     return path
+
+
+def shipped(name: str) -> tuple[Path, str, str | None, list[float]]:
+    """(MJCF path, tip, base or None, tool axis) of a shipped arm, read from its arm.toml."""
+    folder = models.arm_dir(name)
+    arm = tomllib.loads((folder / "arm.toml").read_text())["arm"]
+    return folder / arm["mjcf"], arm["tip"], arm.get("base") or None, arm.get("tool_axis", [0.0, 0.0, 1.0])
+
+
+def arm_cases() -> list:
+    """Parameters of ``ik_arm``: every shipped arm, then the Menagerie arms."""
+    cases = [pytest.param(("shipped", name), id=name) for name in models.available()]
+    cases += [pytest.param(("shared", name), id=name) for name in MENAGERIE_ARMS]
+    return cases
+
+
+@pytest.fixture(params=arm_cases())
+def ik_arm(request: pytest.FixtureRequest) -> tuple[Chain, np.ndarray]:
+    """(chain, tool axis in the tip frame) of a shipped arm or a Menagerie arm (the IK tests' arms)."""
+    where, name = request.param
+    if where == "shipped":
+        path, tip, base, tool = shipped(name)
+        return Chain.from_mjcf(path, tip, base), np.array(tool)
+    file, tip = MENAGERIE_ARMS[name]
+    # SO-101's gripperframe x axis is its wrist-roll axis; the others point their tool along z.
+    tool = [1.0, 0.0, 0.0] if name.startswith("so101") else [0.0, 0.0, 1.0]
+    return Chain.from_mjcf(request.getfixturevalue("shared_arms") / file, tip), np.array(tool)
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:

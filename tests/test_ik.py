@@ -7,7 +7,6 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
-import tomllib
 from pathlib import Path
 
 import mujoco
@@ -15,12 +14,12 @@ import numpy as np
 import pytest
 
 from armctl import models
-from armctl.controller.ik import IKResult, StopReason, Task, solve, solve_two_link
+from armctl.controller.ik import IKResult, Solver, StopReason, Task, solve, solve_two_link
 from armctl.controller.kinematics import Chain
 from armctl.controller.lsq import normal_solver
 from armctl.controller.residuals import log_rotation
 from armctl.drivers.errors import ModelError
-from tests.conftest import MENAGERIE_ARMS
+from tests.conftest import shipped
 
 TEST_MODELS = Path(__file__).parent / "models"
 MIXED = TEST_MODELS / "mixed_tree.xml"
@@ -28,31 +27,6 @@ FLOOR = TEST_MODELS / "planar_floor.xml"
 TOL = 1e-5  # [m] and [rad]: what "reached" means in these tests
 # Deterministic budgets: no clock, a bounded number of restarts.
 BUDGET = {"timeout": None, "max_restarts": 200}
-
-
-def shipped(name: str) -> tuple[Path, str, str | None, list[float]]:
-    folder = models.arm_dir(name)
-    arm = tomllib.loads((folder / "arm.toml").read_text())["arm"]
-    return folder / arm["mjcf"], arm["tip"], arm.get("base") or None, arm.get("tool_axis", [0.0, 0.0, 1.0])
-
-
-def arm_cases() -> list:
-    cases = [pytest.param(("shipped", name), id=name) for name in models.available()]
-    cases += [pytest.param(("shared", name), id=name) for name in MENAGERIE_ARMS]
-    return cases
-
-
-@pytest.fixture(params=arm_cases())
-def arm(request: pytest.FixtureRequest) -> tuple[Chain, np.ndarray]:
-    """(chain, tool axis in the tip frame) of a shipped arm or a Menagerie arm."""
-    where, name = request.param
-    if where == "shipped":
-        path, tip, base, tool = shipped(name)
-        return Chain.from_mjcf(path, tip, base), np.array(tool)
-    file, tip = MENAGERIE_ARMS[name]
-    # SO-101's gripperframe x axis is its wrist-roll axis; the others point their tool along z.
-    tool = [1.0, 0.0, 0.0] if name.startswith("so101") else [0.0, 0.0, 1.0]
-    return Chain.from_mjcf(request.getfixturevalue("shared_arms") / file, tip), np.array(tool)
 
 
 def rotation_angle(R: np.ndarray) -> float:
@@ -73,8 +47,8 @@ def reached(chain: Chain, q: np.ndarray, X_BT: np.ndarray, mode: str, tool: np.n
 
 # ---- FK(IK(target)) on every arm ------------------------------------------------------------------
 @pytest.mark.parametrize(("mode", "count"), [("pose", 1000), ("position", 300), ("axis", 300)])
-def test_fk_of_ik_reaches_random_reachable_targets(arm: tuple[Chain, np.ndarray], mode: str, count: int) -> None:
-    chain, tool = arm
+def test_fk_of_ik_reaches_random_reachable_targets(ik_arm: tuple[Chain, np.ndarray], mode: str, count: int) -> None:
+    chain, tool = ik_arm
     rng = np.random.default_rng(2024)
     hits = 0
     for _ in range(count):
@@ -88,8 +62,8 @@ def test_fk_of_ik_reaches_random_reachable_targets(arm: tuple[Chain, np.ndarray]
     assert hits >= 0.995 * count, f"{hits}/{count} targets reached in mode {mode}"
 
 
-def test_axis_mode_takes_a_position_and_a_direction(arm: tuple[Chain, np.ndarray]) -> None:
-    chain, tool = arm
+def test_axis_mode_takes_a_position_and_a_direction(ik_arm: tuple[Chain, np.ndarray]) -> None:
+    chain, tool = ik_arm
     rng = np.random.default_rng(5)
     for _ in range(50):
         X_BT = chain.fk(chain.random(rng))
@@ -372,6 +346,34 @@ def test_bad_input_raises_value_error_naming_the_argument(so101m: Chain, kwargs:
 def test_unknown_tip_in_a_task_lists_the_chain_tips(so101m: Chain) -> None:
     with pytest.raises(ModelError, match="unknown tip 'jaw'; this chain's tips: gripperframe"):
         solve(so101m, [Task(np.eye(4), tip="jaw")])
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "given"),
+    [({"mode": "position"}, "mode"), ({"axis": [0, 0, 1]}, "axis"), ({"weights": [1] * 6}, "weights"),
+     ({"tool_axis": [1, 0, 0], "mode": "pose"}, "mode, tool_axis")],
+)  # fmt: skip
+def test_tasks_with_mode_axis_or_weights_arguments_are_refused(so101m: Chain, kwargs: dict, given: str) -> None:
+    """A Task carries its own mode, axis, tool axis and weights: the same given to solve beside it
+    would be ignored, so they are refused (regression: they were silently dropped)."""
+    X = so101m.fk(so101m.mid_range())
+    with pytest.raises(ValueError, match=f"^target is given as Task: set {given} in the Task, not as arguments to solve$"):
+        solve(so101m, Task(X, mode="pose"), **kwargs)
+    with pytest.raises(ValueError, match="^target is given as Task"):
+        Solver(so101m).solve([Task(X)], **kwargs)
+    assert solve(so101m, Task(X), **BUDGET).success  # the task alone is solved
+
+
+def test_a_solver_keeps_its_chain_state_and_solves_as_the_one_call_form(so101m: Chain) -> None:
+    """``Solver(chain).solve`` and ``solve(chain, ...)`` give the same answer; a second Solver of the
+    same chain builds its own state (no module-level cache shared behind the caller's back)."""
+    X = so101m.fk(so101m.random(np.random.default_rng(21)))
+    a, b = Solver(so101m), Solver(so101m)
+    first = a.solve(X, **BUDGET)
+    assert first.success and np.array_equal(first.q, solve(so101m, X, **BUDGET).q)
+    assert np.array_equal(a.solve(X, **BUDGET).q, first.q)  # kept state changes nothing
+    assert a.table is a.table and a.table is not b.table
+    np.testing.assert_array_equal(a.table.q, b.table.q)  # the table depends on the chain alone
 
 
 def test_seed_outside_the_limits_is_clipped(so101m: Chain) -> None:

@@ -1,4 +1,4 @@
-"""``ik_batch.solve_many``: many targets in one vectorised solve, judged by independent forward kinematics.
+"""``ik.solve_many``: many targets in one vectorised solve, judged by independent forward kinematics.
 
 Targets are poses the arm can reach (FK of random configurations within the limits), for the shipped arms
 and the Menagerie arms; every solution is checked with ``Chain.fk`` against its target and against the
@@ -10,24 +10,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from armctl.controller.ik import solve
-from armctl.controller.ik_batch import solve_many
+from armctl.controller.ik import solve, solve_many
 from armctl.controller.kinematics import Chain
-from tests.conftest import MENAGERIE_ARMS
-from tests.test_ik import TOL, arm_cases, reached, shipped
+from tests.conftest import shipped
+from tests.test_ik import TOL, reached
 
 N = 300  # targets per arm and mode
-
-
-@pytest.fixture(params=arm_cases())
-def arm(request: pytest.FixtureRequest) -> tuple[Chain, np.ndarray]:
-    where, name = request.param
-    if where == "shipped":
-        path, tip, base, tool = shipped(name)
-        return Chain.from_mjcf(path, tip, base), np.array(tool)
-    file, tip = MENAGERIE_ARMS[name]
-    tool = [1.0, 0.0, 0.0] if name.startswith("so101") else [0.0, 0.0, 1.0]
-    return Chain.from_mjcf(request.getfixturevalue("shared_arms") / file, tip), np.array(tool)
 
 
 def reachable(chain: Chain, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
@@ -36,8 +24,8 @@ def reachable(chain: Chain, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 @pytest.mark.parametrize("mode", ["position", "axis", "pose"])
-def test_solve_many_reaches_reachable_targets_within_the_limits(arm: tuple[Chain, np.ndarray], mode: str) -> None:
-    chain, tool = arm
+def test_solve_many_reaches_reachable_targets_within_the_limits(ik_arm: tuple[Chain, np.ndarray], mode: str) -> None:
+    chain, tool = ik_arm
     if mode == "pose" and chain.n < 6:
         pytest.skip("a 5-joint arm cannot reach arbitrary poses")
     _, X = reachable(chain, N, seed=3)
