@@ -23,7 +23,7 @@ import mujoco
 import numpy as np
 from numpy.typing import ArrayLike
 
-from armctl.controller import checks, ik, loop, trajectory
+from armctl.controller import cartesian, checks, ik, loop, trajectory
 from armctl.controller.config import (
     SERVO_MODELS,
     SERVO_STIFFNESS,
@@ -378,7 +378,7 @@ class Arm:
         """IK, safety checks and the trajectory from the present pose; nothing moves.
 
         Raises UnreachableError (with the closest reachable distance),
-        RefusedError (collision / holding torque) or trajectory.PathError.
+        RefusedError (collision / holding torque) or cartesian.PathError.
         """
         q_present = np.asarray(q_present, dtype=float)
         result, mode = self.solve(target, self.chain_q(q_present))
@@ -398,7 +398,7 @@ class Arm:
         (no IK); nothing moves.
 
         Raises LimitError naming the first joint outside its calibrated limits, RefusedError
-        (collision at the goal or along the path, holding torque) or trajectory.PathError.
+        (collision at the goal or along the path, holding torque) or cartesian.PathError.
         """
         goal = np.asarray(goal, dtype=float)
         self.check_limits(goal)
@@ -466,7 +466,7 @@ class Arm:
                 r = self.solver.solve(p, qc, mode="position", **kw)
             return _BusResult(self.bus_q(r.q, q_prev), r.success, r.position_error)
 
-        return trajectory.plan_line(
+        return cartesian.plan_line(
             q_present,
             X_goal if mode != "position" else target.position,
             solve=solve_waypoint,

@@ -1004,7 +1004,7 @@ def _exit_code(e: BaseException) -> int:
         return EXIT_FAULT  # before the imports below (~50 ms): a bus fault is named within its time bound
     from armctl.controller.arm import RefusedError, UnreachableError
     from armctl.controller.calibrate import CalibrationAborted
-    from armctl.controller.trajectory import PathError
+    from armctl.controller.cartesian import PathError
     from armctl.drivers.provision import ProvisionError
 
     if isinstance(e, (UnreachableError, RefusedError, PathError, ProvisionError, CalibrationAborted)):

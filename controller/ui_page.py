@@ -195,7 +195,7 @@ def judge(arm: "Arm", target: "Target", q_present: np.ndarray, q_seed: np.ndarra
     A refused target's ghost is the IK answer warm-started from ``q_seed`` (the last ghost, chain
     order), so the ghost follows the gizmo smoothly even where no move is allowed."""
     from armctl.controller.arm import RefusedError, UnreachableError
-    from armctl.controller.trajectory import PathError
+    from armctl.controller.cartesian import PathError
 
     try:
         plan = arm.plan(target, q_present)

@@ -562,7 +562,7 @@ def test_sim_move_puts_the_tip_on_target(so101):
 def test_sim_line_with_gravity_feed_forward_stays_on_the_line(so101):
     from armctl.controller import ik
     from armctl.controller.checks import sag_offset
-    from armctl.controller.trajectory import plan_line
+    from armctl.controller.cartesian import plan_line
     from armctl.sim.firmware import MOTORS
 
     _, specs, limits, chain, model = so101

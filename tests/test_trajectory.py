@@ -12,16 +12,14 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
+from armctl.controller.cartesian import LineOptions, PathError, plan_line
 from armctl.controller.trajectory import (
     PEAK_ACCELERATION,
     PEAK_VELOCITY,
     JointLimits,
     JointTrajectory,
-    LineOptions,
-    PathError,
     min_jerk,
     plan_joint_move,
-    plan_line,
 )
 from armctl.drivers.errors import LimitError
 
