@@ -1,4 +1,4 @@
-"""Straight-line Python code generation for the float kernels of ``controller.kinematics``
+"""Straight-line Python code generation for the float kernels of ``controller.chain_kernel``
 and ``controller.residuals``.
 
 For chains of n <= 7 coordinates a handful of numpy calls costs more than the

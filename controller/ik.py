@@ -57,7 +57,8 @@ from armctl.controller import ik_batch, seeds
 from armctl.controller.descent import Attempt, Settings, descend
 from armctl.controller.ik_goals import goal, vector
 from armctl.controller.ik_limits import chain_data, clip, collisions, narrowed, near_seed
-from armctl.controller.kinematics import Chain, JointKind
+from armctl.controller.chain_model import JointKind
+from armctl.controller.kinematics import Chain
 from armctl.controller.residuals import Evaluation, Goal, evaluator
 
 __all__ = ["IKResult", "Mode", "Solver", "StopReason", "Task", "TwoLinkSolution", "solve", "solve_many", "solve_two_link", "solver"]

@@ -27,7 +27,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from armctl.controller import seeds
 from armctl.controller.descent import ACTIVE_ROUNDS, HALVINGS, LAMBDA0, MU, NEAR, SLOW, SLOW_RUN, STATIONARY
-from armctl.controller.kinematics import Chain, JointKind
+from armctl.controller.chain_model import JointKind
+from armctl.controller.kinematics import Chain
 
 __all__ = ["BatchResult", "Kernel", "compile_kernel", "parse", "solve_batch"]
 

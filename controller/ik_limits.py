@@ -18,7 +18,8 @@ import mujoco
 import numpy as np
 from numpy.typing import ArrayLike
 
-from armctl.controller.kinematics import Chain, JointKind
+from armctl.controller.chain_model import JointKind
+from armctl.controller.kinematics import Chain
 
 __all__ = ["TURN", "ChainData", "chain_data", "clip", "collisions", "narrowed", "near_seed"]
 

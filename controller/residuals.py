@@ -27,8 +27,9 @@ import operator
 from collections.abc import Callable, MutableMapping, Sequence
 from dataclasses import dataclass
 
+from armctl.controller.chain_kernel import rotvec_terms
 from armctl.controller.codegen import Emitter, fmt, prune
-from armctl.controller.kinematics import Chain, rotvec_terms
+from armctl.controller.kinematics import Chain
 
 __all__ = ["Evaluation", "Goal", "axis_frame", "evaluator", "fused", "fused_source", "log_rotation"]
 

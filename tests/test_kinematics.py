@@ -12,7 +12,9 @@ import numpy as np
 import pytest
 
 from armctl import models
-from armctl.controller.kinematics import Chain, JointKind, rotvec_terms
+from armctl.controller.chain_kernel import rotvec_terms
+from armctl.controller.chain_model import JointKind
+from armctl.controller.kinematics import Chain
 from armctl.drivers.errors import ModelError
 from tests.conftest import MENAGERIE_ARMS
 
