@@ -2,7 +2,16 @@
 
 This is the glue the CLI uses; every step of ``armctl move`` lives here so it
 can be tested without a terminal. Frames as in ``controller.kinematics``: W
-world, E tip, T target; positions [m], angles [rad].
+world, B the chain's base (arm.toml ``base``; W when none), E tip, T target;
+positions [m], angles [rad].
+
+Frame contract: everything an ``Arm`` takes and gives is in the world frame W,
+the frame of the MJCF, the simulation and a scene's objects: a ``Target``
+(p_WT, R_WT, the tool-axis direction), ``tip_pose`` (X_WE), the closest point
+of an unreachable target, the waypoints of a straight line. Only the chain and
+its IK work in B; ``Arm`` converts with X_WB (``Chain.base_pose``), so an arm
+whose base body is mounted away from the world's origin, or turned, reaches
+the world point it is given.
 
 Bus order vs chain order: the bus carries every servo joint (arm + gripper),
 the chain only the joints between the base and the tip. ``Arm.chain_index``
@@ -166,6 +175,8 @@ class Arm:
         except ModelError as e:
             raise ModelError(f"{config.path}: {e}") from e
         self.solver = ik.Solver(self.chain)  # the chain's IK state, kept for every solve of this arm
+        self.X_WB = self.chain.base_pose()  # the chain's base in the world [m]
+        self.X_BW = _inverse(self.X_WB)
         names = list(config.joint_names)
         missing = [j for j in self.chain.joint_names if j not in names]
         self.kinematic_only = tuple(missing)
@@ -252,7 +263,18 @@ class Arm:
 
     def tip_pose(self, q_bus: ArrayLike) -> np.ndarray:
         """X_WE, shape (4, 4), for bus-order joint values [rad]."""
-        return self.chain.fk(self.chain_q(q_bus))
+        return self.X_WB @ self.chain.fk(self.chain_q(q_bus))
+
+    def in_base(self, target: Target) -> Target:
+        """``target`` (world frame) in the chain's base frame B: p_BT = R_BW p_WT + p_BW,
+        R_BT = R_BW R_WT, and the tool-axis direction turned by R_BW."""
+        R_BW, p_BW = self.X_BW[:3, :3], self.X_BW[:3, 3]
+        return dataclasses.replace(
+            target,
+            position=R_BW @ target.position + p_BW,
+            rotation=None if target.rotation is None else R_BW @ target.rotation,
+            axis=None if target.axis is None else R_BW @ target.axis,
+        )
 
     # ------------------------------------------------------------------ IK
     def solve(
@@ -284,6 +306,8 @@ class Arm:
         the tip ends short.
         """
         target = _within_reach_of_numbers(target)
+        approach = self.X_BW[:3, :3] @ self._approach(target.position) if self.config.ik_mode == "axis" else None
+        target = self.in_base(target)  # the chain solves in its base frame
         common = dict(
             position_tolerance=_POSITION_TOLERANCE,
             orientation_tolerance=target.orientation_tolerance,
@@ -298,7 +322,7 @@ class Arm:
         elif target.axis is not None:
             tries = [("axis", target.position, target.axis)]
         elif self.config.ik_mode == "axis":
-            tries = [("axis", target.position, self._approach(target.position)), ("position", target.position, None)]
+            tries = [("axis", target.position, approach), ("position", target.position, None)]
         else:
             tries = [("position", target.position, None)]
         if warm:
@@ -328,12 +352,13 @@ class Arm:
         return lower, upper
 
     def _approach(self, p: np.ndarray) -> np.ndarray:
-        """The configured approach direction, turned about world z towards the target."""
+        """The configured approach direction (world frame), turned about world z towards the target
+        p_WT [m] as seen from the base's origin."""
         a = np.asarray(self.config.approach, dtype=float)
-        if math.hypot(p[0], p[1]) < 1e-6:
+        dx, dy = p[0] - self.X_WB[0, 3], p[1] - self.X_WB[1, 3]
+        if math.hypot(dx, dy) < 1e-6:
             return a
-        yaw = math.atan2(p[1], p[0])
-        return _rz(yaw) @ a
+        return _rz(math.atan2(dy, dx)) @ a
 
     # ---------------------------------------------------------------- bus
     def open_bus(
@@ -444,7 +469,7 @@ class Arm:
         restarts: a restart could jump to another branch, which the planner
         would report as a jump rather than as the real failure.
         """
-        X_goal = self.chain.fk(result.q)
+        X_goal = self.X_WB @ self.chain.fk(result.q)  # X_WG
         X_goal[:3, 3] = target.position
         tool = np.asarray(self.config.tool_axis, dtype=float)
         kw = dict(
@@ -455,8 +480,10 @@ class Arm:
             tool_axis=tool,
         )
 
-        def solve_waypoint(X: np.ndarray, q_prev: np.ndarray) -> _BusResult:
+        def solve_waypoint(X_W: np.ndarray, q_prev: np.ndarray) -> _BusResult:
             qc = self.chain_q(q_prev)
+            # the line is planned in W (its fk is tip_pose); the chain solves in B
+            X = self.X_BW @ X_W if np.ndim(X_W) == 2 else self.X_BW[:3, :3] @ X_W + self.X_BW[:3, 3]
             if mode == "pose":
                 r = self.solver.solve(X, qc, mode="pose", **kw)
             elif mode == "axis":
@@ -486,7 +513,7 @@ class Arm:
     def unreachable(self, target: Target, result: ik.IKResult, mode: str, q_seed: np.ndarray) -> UnreachableError:
         """The error for a target IK could not reach: how far the closest reachable point is,
         or, when the position itself is reachable, how far off the orientation stays."""
-        closest = self.chain.fk(result.q)[:3, 3]
+        closest = (self.X_WB @ self.chain.fk(result.q))[:3, 3]  # p_WE
         if _within_reach_of_numbers(target) is target:
             best = self.closest_distance(target, q_seed)
         else:  # solved along its direction: the distance from the closest point found
@@ -510,7 +537,7 @@ class Arm:
     def closest_distance(self, target: Target, q_seed: np.ndarray) -> float:
         """Distance [m] from the target position to the closest reachable tip position."""
         res = self.solver.solve(
-            _within_reach_of_numbers(target).position, q_seed, mode="position", timeout=_IK_TIMEOUT,
+            self.in_base(_within_reach_of_numbers(target)).position, q_seed, mode="position", timeout=_IK_TIMEOUT,
             solutions=_IK_SOLUTIONS,
         )
         return float(res.position_error)
@@ -618,6 +645,14 @@ def _length(d: float) -> str:
     if not math.isfinite(d):
         return f"more than {np.finfo(float).max:.3g} m"
     return f"{d * 1000:.1f} mm" if d < 10.0 else f"{d:.3g} m"
+
+
+def _inverse(X: np.ndarray) -> np.ndarray:
+    """inv(X_AB) = X_BA of a rigid transform, shape (4, 4)."""
+    out = np.eye(4)
+    out[:3, :3] = X[:3, :3].T
+    out[:3, 3] = -X[:3, :3].T @ X[:3, 3]
+    return out
 
 
 def _rx(a: float) -> np.ndarray:

@@ -92,8 +92,9 @@ def compute(arm: "Arm", *, step: float, z: float, y: float, axis: np.ndarray | N
 
 def _status(arm: "Arm", points: np.ndarray, axis: np.ndarray | None, rotation: np.ndarray | None) -> np.ndarray:
     status = np.full(len(points), UNREACHABLE)
-    near = np.flatnonzero(np.linalg.norm(points, axis=1) <= 1.02 * reach(arm))  # farther is out of reach
-    p = points[near]
+    near = np.flatnonzero(np.linalg.norm(points - arm.X_WB[:3, 3], axis=1) <= 1.02 * reach(arm))  # farther: out of reach
+    R_BW, p_BW = arm.X_BW[:3, :3], arm.X_BW[:3, 3]
+    p = points[near] @ R_BW.T + p_BW  # the grid is in the world, the chain solves in its base frame
     lower, upper = arm.ik_limits()
     # a few restarts from the lookup table's nearest configurations: a grid point they all miss is taken
     # as out of reach (a target's own `armctl ik` searches longer)
@@ -101,15 +102,15 @@ def _status(arm: "Arm", points: np.ndarray, axis: np.ndarray | None, rotation: n
                   tool_axis=arm.config.tool_axis, max_restarts=_RESTARTS)  # fmt: skip
     if rotation is not None:
         X = np.broadcast_to(np.eye(4), (len(p), 4, 4)).copy()
-        X[:, :3, :3], X[:, :3, 3] = rotation, p
+        X[:, :3, :3], X[:, :3, 3] = R_BW @ rotation, p
         res = arm.solver.solve_many(X, mode="pose", **common)
         q, ok = res.q, res.success
     elif axis is not None:
-        res = arm.solver.solve_many(p, mode="axis", axis=axis, **common)
+        res = arm.solver.solve_many(p, mode="axis", axis=R_BW @ axis, **common)
         q, ok = res.q, res.success
     else:
         if arm.config.ik_mode == "axis":
-            directions = np.array([arm._approach(x) for x in p])
+            directions = np.array([arm._approach(x) for x in points[near]]) @ R_BW.T
             res = arm.solver.solve_many(p, mode="axis", axis=directions, **common)
         else:
             res = arm.solver.solve_many(p, mode="position", **common)
