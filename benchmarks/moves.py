@@ -60,7 +60,8 @@ import numpy as np  # noqa: E402
 
 from benchmarks.bus import machine_info  # noqa: E402
 from clihelp import TipFK, run_armctl  # noqa: E402
-from armctl.controller.arm import Arm, RefusedError, Target, UnreachableError  # noqa: E402
+from armctl.controller.arm import Arm, RefusedError, UnreachableError  # noqa: E402
+from armctl.controller.target import Target  # noqa: E402
 from armctl.drivers.errors import ArmError  # noqa: E402
 from simbus import BusHandle, start_bus  # noqa: E402
 

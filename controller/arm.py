@@ -21,28 +21,26 @@ present position during a move.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import mujoco
 import numpy as np
 from numpy.typing import ArrayLike
 
-from armctl.controller import cartesian, checks, ik, loop, trajectory
+from armctl.controller import buses, cartesian, checks, ik, loop, trajectory
 from armctl.controller.config import (
     SERVO_MODELS,
     SERVO_STIFFNESS,
     ArmConfig,
-    SlideCalibration,
     UserConfig,
     load_arm,
     load_user_config,
 )
 from armctl.controller.kinematics import Chain
+from armctl.controller.target import Target, format_length, format_position, rot_z, within_reach_of_numbers
 from armctl.drivers.base import ExitPolicy, ServoBus
 from armctl.drivers.errors import ArmError, ConfigError, LimitError, ModelError
 
@@ -51,13 +49,6 @@ from armctl.drivers.errors import ArmError, ConfigError, LimitError, ModelError
 _IK_TIMEOUT = 0.25  # [s]
 _IK_SOLUTIONS = 8
 _POSITION_TOLERANCE = 1e-5  # [m]
-_ORIENTATION_TOLERANCE = 1e-4  # [rad] where no orientation was asked (the arm's default tool axis)
-# How close an orientation asked with --rpy/--quat/--axis must be reached, unless the user says
-# otherwise: a 5-DOF arm reaches most poses only to a fraction of a degree.
-ORIENTATION_TOLERANCE = math.radians(1.0)  # [rad]
-# No arm reaches this far [m]: a target beyond it is solved as the point this far along its
-# direction (the same closest reachable point; a 1e308 m target would overflow the solver's squares).
-_FAR = 1e3
 _CLIP_NOTICE = 1e-6  # [rad or m] a keyframe clipped by more than this into the calibrated limits is reported
 # IK first looks this fraction of each joint's range away from its limits (see Arm.solve).
 _LIMIT_MARGIN = 0.05
@@ -78,79 +69,6 @@ class RefusedError(ArmError):
     def __init__(self, message: str, problems: list[str]) -> None:
         super().__init__(message)
         self.problems = problems
-
-
-@dataclass(frozen=True)
-class Target:
-    """A tip target in the world frame.
-
-    position p_WT shape (3,) [m]; rotation R_WT shape (3, 3) or None; axis: the
-    world direction the arm's tool axis should point along, shape (3,) or None.
-    With neither rotation nor axis the arm's default IK mode applies.
-    orientation_tolerance [rad]: how close the rotation or axis must be reached.
-    """
-
-    position: np.ndarray
-    rotation: np.ndarray | None = None
-    axis: np.ndarray | None = None
-    orientation_tolerance: float = _ORIENTATION_TOLERANCE
-
-    @staticmethod
-    def parse(
-        xyz: ArrayLike,
-        *,
-        rpy: ArrayLike | None = None,
-        quat: ArrayLike | None = None,
-        axis: ArrayLike | None = None,
-        orientation_tolerance: float | None = None,
-    ) -> "Target":
-        """Build and check a target; raises ValueError naming the bad argument.
-
-        rpy: roll, pitch, yaw [rad] (R = Rz(yaw) Ry(pitch) Rx(roll)); quat: w, x, y, z;
-        orientation_tolerance [rad] for an orientation given (default ORIENTATION_TOLERANCE).
-        """
-        p = _finite(xyz, 3, "target")
-        tol = ORIENTATION_TOLERANCE if orientation_tolerance is None else float(orientation_tolerance)
-        if not (math.isfinite(tol) and 0 < tol <= math.pi):
-            raise ValueError(f"--orientation-tolerance must be within (0, 180] deg, got {math.degrees(tol):g} deg")
-        given = [name for name, v in (("--rpy", rpy), ("--quat", quat), ("--axis", axis)) if v is not None]
-        if len(given) > 1:
-            raise ValueError(f"give one of --rpy, --quat, --axis, not {' and '.join(given)}")
-        rotation = None
-        direction = None
-        if rpy is not None:
-            r, pch, y = _finite(rpy, 3, "--rpy")
-            rotation = _rz(y) @ _ry(pch) @ _rx(r)
-        elif quat is not None:
-            w, x, yq, z = _finite(quat, 4, "--quat")
-            norm = math.sqrt(w * w + x * x + yq * yq + z * z)
-            if norm < 1e-9:
-                raise ValueError("--quat must not be zero")
-            w, x, yq, z = (v / norm for v in (w, x, yq, z))
-            rotation = np.array(
-                [
-                    [1 - 2 * (yq * yq + z * z), 2 * (x * yq - z * w), 2 * (x * z + yq * w)],
-                    [2 * (x * yq + z * w), 1 - 2 * (x * x + z * z), 2 * (yq * z - x * w)],
-                    [2 * (x * z - yq * w), 2 * (yq * z + x * w), 1 - 2 * (x * x + yq * yq)],
-                ]
-            )
-        elif axis is not None:
-            a = _finite(axis, 3, "--axis")
-            n = float(np.linalg.norm(a))
-            if n < 1e-9:
-                raise ValueError("--axis must not be the zero vector")
-            direction = a / n
-        if rotation is None and direction is None:
-            return Target(p)
-        return Target(p, rotation, direction, tol)
-
-    def pose(self) -> np.ndarray:
-        """X_WT, shape (4, 4) (identity rotation when none was given)."""
-        X = np.eye(4)
-        X[:3, 3] = self.position
-        if self.rotation is not None:
-            X[:3, :3] = self.rotation
-        return X
 
 
 @dataclass(frozen=True)
@@ -176,7 +94,7 @@ class Arm:
             raise ModelError(f"{config.path}: {e}") from e
         self.solver = ik.Solver(self.chain)  # the chain's IK state, kept for every solve of this arm
         self.X_WB = self.chain.base_pose()  # the chain's base in the world [m]
-        self.X_BW = _inverse(self.X_WB)
+        self.X_BW = np.linalg.inv(self.X_WB)
         names = list(config.joint_names)
         missing = [j for j in self.chain.joint_names if j not in names]
         self.kinematic_only = tuple(missing)
@@ -265,17 +183,6 @@ class Arm:
         """X_WE, shape (4, 4), for bus-order joint values [rad]."""
         return self.X_WB @ self.chain.fk(self.chain_q(q_bus))
 
-    def in_base(self, target: Target) -> Target:
-        """``target`` (world frame) in the chain's base frame B: p_BT = R_BW p_WT + p_BW,
-        R_BT = R_BW R_WT, and the tool-axis direction turned by R_BW."""
-        R_BW, p_BW = self.X_BW[:3, :3], self.X_BW[:3, 3]
-        return dataclasses.replace(
-            target,
-            position=R_BW @ target.position + p_BW,
-            rotation=None if target.rotation is None else R_BW @ target.rotation,
-            axis=None if target.axis is None else R_BW @ target.axis,
-        )
-
     # ------------------------------------------------------------------ IK
     def solve(
         self,
@@ -305,9 +212,9 @@ class Arm:
         and on a goal at a limit those are clipped away, so the joint sags and
         the tip ends short.
         """
-        target = _within_reach_of_numbers(target)
+        target = within_reach_of_numbers(target)
         approach = self.X_BW[:3, :3] @ self._approach(target.position) if self.config.ik_mode == "axis" else None
-        target = self.in_base(target)  # the chain solves in its base frame
+        target = target.expressed_in(self.X_BW)  # the chain solves in its base frame
         common = dict(
             position_tolerance=_POSITION_TOLERANCE,
             orientation_tolerance=target.orientation_tolerance,
@@ -358,7 +265,7 @@ class Arm:
         dx, dy = p[0] - self.X_WB[0, 3], p[1] - self.X_WB[1, 3]
         if math.hypot(dx, dy) < 1e-6:
             return a
-        return _rz(math.atan2(dy, dx)) @ a
+        return rot_z(math.atan2(dy, dx)) @ a
 
     # ---------------------------------------------------------------- bus
     def open_bus(
@@ -370,33 +277,10 @@ class Arm:
         keyframe: str | None = None,
         scene: Path | None = None,
     ) -> ServoBus:
-        """The bus for this arm (not yet open): the simulation without a port (with a scene's objects
-        when given), else the vendor's driver."""
-        settings = self.user.settings
-        policy = exit_policy or settings.exit_policy or ExitPolicy.HOLD
-        rest = self.config.keyframe(self.config.rest)
-        port = port or settings.port
-        if port is None:
-            from armctl.drivers.sim import SimDriver
-
-            return SimDriver(
-                self.config.mjcf,
-                self.specs,
-                speed=speed or settings.speed or 1.0,
-                keyframe=keyframe or self.config.home,
-                exit_policy=policy,
-                rest_pose=rest,
-                scene=scene,
-            )
-        if self.config.vendor == "feetech":
-            from armctl.drivers.feetech import FeetechBus
-
-            return FeetechBus(
-                port, self.specs, baud=self.config.baud, protocol=self.config.protocol, exit_policy=policy, rest_pose=rest
-            )
-        from armctl.drivers.dynamixel import DynamixelBus
-
-        return DynamixelBus(port, self.specs, baud=self.config.baud, exit_policy=policy, rest_pose=rest)
+        """The bus for this arm (not yet open): ``buses.bus_for`` with the arm's configuration,
+        servo specs and the user's settings."""
+        return buses.bus_for(self.config, self.specs, self.user.settings, port, speed=speed, exit_policy=exit_policy,
+                             keyframe=keyframe, scene=scene)  # fmt: skip
 
     # --------------------------------------------------------------- moves
     def plan(self, target: Target, q_present: ArrayLike, *, linear: bool = False, speed: float = 1.0) -> Plan:
@@ -453,7 +337,7 @@ class Arm:
         """RefusedError when the path collides."""
         # An arm that rested unpowered may lean on itself or the table: the contact it starts
         # in is allowed (not deeper), so it can move out of it.
-        tolerance = max(1e-4, self._start_penetration(q_present) + 5e-4)
+        tolerance = max(1e-4, checks.penetration(self.chain.model, self.joint_names, np.clip(q_present, self.lower, self.upper)) + 5e-4)
         problems = checks.check_path(self.chain.model, traj, self.joint_names, penetration_tolerance=tolerance)
         if problems:
             raise RefusedError("refusing to move: the path collides " + "; ".join(problems), problems)
@@ -503,26 +387,19 @@ class Arm:
             tool_axis=tool if mode == "axis" else None,
         )
 
-    def _start_penetration(self, q_present: np.ndarray) -> float:
-        """Deepest contact penetration [m] at the present pose (0 when free)."""
-        data = mujoco.MjData(self.chain.model)
-        data.qpos[:] = checks.full_qpos(self.chain.model, self.joint_names, np.clip(q_present, self.lower, self.upper))
-        mujoco.mj_forward(self.chain.model, data)
-        return max([0.0] + [-float(c.dist) for c in data.contact[: data.ncon]])
-
     def unreachable(self, target: Target, result: ik.IKResult, mode: str, q_seed: np.ndarray) -> UnreachableError:
         """The error for a target IK could not reach: how far the closest reachable point is,
         or, when the position itself is reachable, how far off the orientation stays."""
         closest = (self.X_WB @ self.chain.fk(result.q))[:3, 3]  # p_WE
-        if _within_reach_of_numbers(target) is target:
+        if within_reach_of_numbers(target) is target:
             best = self.closest_distance(target, q_seed)
         else:  # solved along its direction: the distance from the closest point found
             best = math.hypot(*(float(a) - float(b) for a, b in zip(target.position, closest)))
-        where = f"target {_fmt(target.position)} m"
+        where = f"target {format_position(target.position)} m"
         if best > 10 * _POSITION_TOLERANCE or mode == "position":
             msg = (
                 f"{where} is out of reach for {self.config.name}: the closest reachable point is "
-                f"{_length(best)} away, at {_fmt(closest)} m"
+                f"{format_length(best)} away, at {format_position(closest)} m"
             )
         else:
             what = "orientation" if mode == "pose" else "tool axis direction"
@@ -537,10 +414,14 @@ class Arm:
     def closest_distance(self, target: Target, q_seed: np.ndarray) -> float:
         """Distance [m] from the target position to the closest reachable tip position."""
         res = self.solver.solve(
-            self.in_base(_within_reach_of_numbers(target)).position, q_seed, mode="position", timeout=_IK_TIMEOUT,
+            within_reach_of_numbers(target).expressed_in(self.X_BW).position, q_seed, mode="position", timeout=_IK_TIMEOUT,
             solutions=_IK_SOLUTIONS,
         )
         return float(res.position_error)
+
+    def _amount(self, k: int, v: float) -> str:
+        """A joint value in a person's units, unsigned when positive: mm on a slide, deg on a hinge."""
+        return self.joint_value(k, v).lstrip("+")
 
     def shortfall(self, report: loop.MoveReport) -> str:
         """Why a move ended short of its goal, from its report: the chain's joints whose last
@@ -566,12 +447,6 @@ class Arm:
         if not reasons and not report.reached and not report.interrupted:
             reasons.append(f"the joints had not settled when the settle time ran out ({report.duration:.2f} s)")
         return "; ".join(reasons)
-
-    def _amount(self, k: int, v: float) -> str:
-        """A joint value in a person's units: mm on a slide, deg on a hinge."""
-        if isinstance(self.specs[k].calibration, SlideCalibration):
-            return f"{v * 1000:.1f} mm"
-        return f"{math.degrees(v):.1f} deg"
 
     def execute(
         self,
@@ -612,59 +487,3 @@ class _BusResult:
     q: np.ndarray
     success: bool
     position_error: float
-
-
-def _within_reach_of_numbers(target: Target) -> Target:
-    """``target``, or, beyond _FAR, the point _FAR along its direction (the same orientation asked)."""
-    p = np.asarray(target.position, dtype=float)
-    if math.hypot(*p) <= _FAR:
-        return target
-    u = p / np.max(np.abs(p))  # scaled first: |p| itself may overflow
-    return dataclasses.replace(target, position=u * (_FAR / float(np.linalg.norm(u))))
-
-
-def _finite(values: ArrayLike, size: int, name: str) -> np.ndarray:
-    try:
-        a = np.asarray(values, dtype=float).reshape(-1)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"{name} must be {size} numbers, got {values!r}") from e
-    if a.size != size:
-        raise ValueError(f"{name} must be {size} numbers, got {a.size}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} must be finite numbers, got {' '.join(f'{v:g}' for v in a)}")
-    return a
-
-
-def _fmt(v: ArrayLike) -> str:
-    """A position [m] as "(x, y, z)": 0.1 mm steps, or 3 significant digits where that would be long."""
-    return "(" + ", ".join(f"{x:.4f}" if abs(x) < 1e4 else f"{x:.3g}" for x in np.asarray(v, dtype=float)) + ")"
-
-
-def _length(d: float) -> str:
-    """A distance [m] for a message: in mm up to 10 m, else in m with 3 significant digits."""
-    if not math.isfinite(d):
-        return f"more than {np.finfo(float).max:.3g} m"
-    return f"{d * 1000:.1f} mm" if d < 10.0 else f"{d:.3g} m"
-
-
-def _inverse(X: np.ndarray) -> np.ndarray:
-    """inv(X_AB) = X_BA of a rigid transform, shape (4, 4)."""
-    out = np.eye(4)
-    out[:3, :3] = X[:3, :3].T
-    out[:3, 3] = -X[:3, :3].T @ X[:3, 3]
-    return out
-
-
-def _rx(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]], dtype=float)
-
-
-def _ry(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]], dtype=float)
-
-
-def _rz(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=float)

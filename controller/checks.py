@@ -93,6 +93,14 @@ def check_goal(
     return problems
 
 
+def penetration(model: mujoco.MjModel, joint_names: Sequence[str], q: ArrayLike) -> float:
+    """Deepest contact penetration [m] with the named joints at q [rad or m] (0 when free)."""
+    data = mujoco.MjData(model)
+    data.qpos[:] = full_qpos(model, joint_names, q)
+    mujoco.mj_forward(model, data)
+    return max([0.0] + [-float(c.dist) for c in data.contact[: data.ncon]])
+
+
 def holding_torques(model: mujoco.MjModel, qpos: ArrayLike, joint_names: Sequence[str]) -> np.ndarray:
     """Torque [N·m] (force [N] on a slide) each named joint's actuator must give to hold
     the arm still at qpos (shape (nq,)), signed along the joint axis; shape (len(joint_names),)."""

@@ -143,7 +143,7 @@ def _load(args: argparse.Namespace):
 
 
 def _target(args: argparse.Namespace, arm: "Arm"):
-    from armctl.controller.arm import Target
+    from armctl.controller.target import Target
 
     tol = args.orientation_tolerance
     if tol is not None:

@@ -43,7 +43,8 @@ import numpy as np
 import ruckig
 
 from armctl.controller import ik, loop
-from armctl.controller.arm import Arm, RefusedError, Target
+from armctl.controller.arm import Arm, RefusedError
+from armctl.controller.target import Target
 from armctl.drivers.base import ServoBus
 
 # Acceleration may build from zero to its limit in this long [s]: max_jerk = max_acceleration / JERK_TIME.

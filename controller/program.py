@@ -159,7 +159,8 @@ def plan(arm: "Arm", program: Program, q_start: np.ndarray) -> list[PlannedStep]
     """Every step planned from the previous one's goal, with the commands' checks; ProgramError(refused)
     naming the step that cannot be done."""
     from armctl.controller import gripper, poses
-    from armctl.controller.arm import RefusedError, Target
+    from armctl.controller.arm import RefusedError
+    from armctl.controller.target import Target
 
     q = np.asarray(q_start, dtype=float)
     out: list[PlannedStep] = []

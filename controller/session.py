@@ -45,7 +45,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from armctl.controller import follow, poses
-from armctl.controller.arm import Arm, Target
+from armctl.controller.arm import Arm
+from armctl.controller.target import Target
 from armctl.controller.config import RATE_HZ_DEFAULT, RATE_RANGE_HZ
 from armctl.drivers.base import ExitPolicy, ServoBus
 from armctl.drivers.errors import ArmError, ConfigError, NotConnectedError

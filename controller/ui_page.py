@@ -31,7 +31,8 @@ from armctl.controller import checks
 from armctl.drivers.errors import ArmError, CommError, NotConnectedError, ServoFault
 
 if TYPE_CHECKING:
-    from armctl.controller.arm import Arm, Target
+    from armctl.controller.arm import Arm
+    from armctl.controller.target import Target
 
 VIEW_HZ = 30.0  # how often the page's arm follows the bus [Hz]
 TEXT_HZ = 5.0  # how often the numbers on the page are rewritten [Hz]
@@ -288,7 +289,7 @@ class Page:
 
     # ---------------------------------------------------------- target -> ghost
     def _make_target(self) -> "Target":
-        from armctl.controller.arm import Target
+        from armctl.controller.target import Target
 
         tol = self.arm.user.settings.orientation_tolerance
         quat = tuple(float(v) for v in self.gizmo.wxyz) if self.orientation.value == ORIENTATIONS[1] else None

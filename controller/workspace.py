@@ -164,7 +164,7 @@ def plot(path: str | Path, arm: "Arm", slices: list[Slice], title: str) -> None:
 
 
 def cmd_workspace(args: argparse.Namespace, out: Any) -> int:
-    from armctl.controller.arm import Target
+    from armctl.controller.target import Target
     from armctl.controller.cli import _load
 
     for name in ("z", "y", "step"):

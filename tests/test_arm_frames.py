@@ -22,8 +22,9 @@ import numpy as np
 import pytest
 
 from armctl import models
-from armctl.controller.arm import Arm, Target
+from armctl.controller.arm import Arm
 from armctl.controller.config import load_arm, load_user_config
+from armctl.controller.target import Target
 from clihelp import run_armctl
 from simbus import start_bus
 

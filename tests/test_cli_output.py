@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from clihelp import TipFK, armctl_command, armctl_env, outside, run_armctl
-from armctl.controller.arm import Target
+from armctl.controller.target import Target
 from armctl.controller.config import load_arm
 from armctl.controller.kinematics import Chain
 from simbus import start_bus

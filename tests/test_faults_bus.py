@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from armctl.controller.arm import Arm, Target
+from armctl.controller.arm import Arm
+from armctl.controller.target import Target
 from armctl.controller.config import load_arm, write_user_config
 from armctl.controller.loop import run as run_loop
 from armctl.drivers.base import ExitPolicy, JointState, RetryPolicy, Sample, ServoBus

@@ -83,7 +83,8 @@ class Armctl:
 
 def planned_peak_speed(arm: str, q_start: np.ndarray, speed: str, none: Path) -> float:
     """The fastest joint speed [rad/s] of the move armctl plans from q_start (its whole trajectory)."""
-    from armctl.controller.arm import Arm, Target
+    from armctl.controller.arm import Arm
+    from armctl.controller.target import Target
 
     none.touch()  # an empty user file: the nominal calibration, as armctl gets it (clihelp.armctl_env)
     a = Arm.load(arm, none)

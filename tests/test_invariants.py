@@ -27,7 +27,8 @@ import pytest
 from hypothesis import HealthCheck, Phase, given, settings
 from hypothesis import strategies as st
 
-from armctl.controller.arm import Arm, RefusedError, Target, UnreachableError
+from armctl.controller.arm import Arm, RefusedError, UnreachableError
+from armctl.controller.target import Target
 from armctl.controller.config import Settings, load_arm, write_user_config
 from armctl.controller.loop import run as run_loop
 from armctl.drivers.base import ExitPolicy, RetryPolicy

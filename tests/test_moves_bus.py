@@ -19,7 +19,8 @@ import pytest
 from clihelp import TipFK, run_armctl
 from simbus import sim_bus  # noqa: F401  (the fixture)
 
-from armctl.controller.arm import Arm, Target
+from armctl.controller.arm import Arm
+from armctl.controller.target import Target
 from armctl.controller.trajectory import plan_joint_move
 
 TOLERANCE = 1e-3  # [m] the goal of issue 10: every reachable target within 1.0 mm

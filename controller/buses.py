@@ -1,0 +1,49 @@
+"""The servo bus of an arm: the in-process simulation, or the vendor's driver on a serial port."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+from armctl.controller.config import ArmConfig, Settings
+from armctl.drivers.base import ExitPolicy, ServoBus, ServoSpec
+
+__all__ = ["bus_for"]
+
+
+def bus_for(
+    config: ArmConfig,
+    specs: Sequence[ServoSpec],
+    settings: Settings,
+    port: str | None = None,
+    *,
+    speed: float | None = None,
+    exit_policy: ExitPolicy | None = None,
+    keyframe: str | None = None,
+    scene: Path | None = None,
+) -> ServoBus:
+    """The bus for the arm of ``config`` (not yet open): the simulation without a port (with a scene's
+    objects when given), else the vendor's driver. Unset arguments come from the user's ``settings``
+    (port, exit policy, speed), then from arm.toml (home, rest)."""
+    policy = exit_policy or settings.exit_policy or ExitPolicy.HOLD
+    rest = config.keyframe(config.rest)
+    port = port or settings.port
+    if port is None:
+        from armctl.drivers.sim import SimDriver
+
+        return SimDriver(
+            config.mjcf,
+            specs,
+            speed=speed or settings.speed or 1.0,
+            keyframe=keyframe or config.home,
+            exit_policy=policy,
+            rest_pose=rest,
+            scene=scene,
+        )
+    if config.vendor == "feetech":
+        from armctl.drivers.feetech import FeetechBus
+
+        return FeetechBus(port, specs, baud=config.baud, protocol=config.protocol, exit_policy=policy, rest_pose=rest)
+    from armctl.drivers.dynamixel import DynamixelBus
+
+    return DynamixelBus(port, specs, baud=config.baud, exit_policy=policy, rest_pose=rest)
