@@ -41,7 +41,7 @@ from armctl.controller.config import (
 )
 from armctl.controller.kinematics import Chain
 from armctl.controller.target import Target, format_length, format_position, rot_z, within_reach_of_numbers
-from armctl.drivers.base import ExitPolicy, ServoBus
+from armctl.drivers.base import ServoBus
 from armctl.drivers.errors import ArmError, ConfigError, LimitError, ModelError
 
 # IK settings for commanding a real arm: a generous budget (one solve per move)
@@ -268,19 +268,8 @@ class Arm:
         return rot_z(math.atan2(dy, dx)) @ a
 
     # ---------------------------------------------------------------- bus
-    def open_bus(
-        self,
-        port: str | None = None,
-        *,
-        speed: float | None = None,
-        exit_policy: ExitPolicy | None = None,
-        keyframe: str | None = None,
-        scene: Path | None = None,
-    ) -> ServoBus:
-        """The bus for this arm (not yet open): ``buses.bus_for`` with the arm's configuration,
-        servo specs and the user's settings."""
-        return buses.bus_for(self.config, self.specs, self.user.settings, port, speed=speed, exit_policy=exit_policy,
-                             keyframe=keyframe, scene=scene)  # fmt: skip
+    #: ``arm.open_bus(port=None, *, speed, exit_policy, keyframe, scene)``: the bus for this arm, not yet open
+    open_bus = buses.open_bus
 
     # --------------------------------------------------------------- moves
     def plan(self, target: Target, q_present: ArrayLike, *, linear: bool = False, speed: float = 1.0) -> Plan:

@@ -4,17 +4,24 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Protocol
 
-from armctl.controller.config import ArmConfig, Settings
+from armctl.controller.config import ArmConfig, UserConfig
 from armctl.drivers.base import ExitPolicy, ServoBus, ServoSpec
 
-__all__ = ["bus_for"]
+__all__ = ["BusOwner", "open_bus"]
 
 
-def bus_for(
-    config: ArmConfig,
-    specs: Sequence[ServoSpec],
-    settings: Settings,
+class BusOwner(Protocol):
+    """What ``open_bus`` reads of an arm (``controller.arm.Arm``, whose ``open_bus`` this is)."""
+
+    config: ArmConfig
+    specs: Sequence[ServoSpec]
+    user: UserConfig
+
+
+def open_bus(
+    arm: BusOwner,
     port: str | None = None,
     *,
     speed: float | None = None,
@@ -22,9 +29,10 @@ def bus_for(
     keyframe: str | None = None,
     scene: Path | None = None,
 ) -> ServoBus:
-    """The bus for the arm of ``config`` (not yet open): the simulation without a port (with a scene's
-    objects when given), else the vendor's driver. Unset arguments come from the user's ``settings``
-    (port, exit policy, speed), then from arm.toml (home, rest)."""
+    """The bus for ``arm`` (not yet open): the simulation without a port (with a scene's objects when
+    given), else the vendor's driver. Unset arguments come from the user's settings (port, exit
+    policy, speed), then from arm.toml (home, rest)."""
+    config, specs, settings = arm.config, arm.specs, arm.user.settings
     policy = exit_policy or settings.exit_policy or ExitPolicy.HOLD
     rest = config.keyframe(config.rest)
     port = port or settings.port
