@@ -1,8 +1,10 @@
 """The benchmark's own view of a chain in a MuJoCo model: joints, limits, coordinates, FK.
 
-Independent of ``controller.kinematics`` on purpose: the benchmark judges every
-solver, armctl included, with MuJoCo's FK (``mj_kinematics``) on the compiled
-model, through this module.
+The joints come from armctl's own reading of the model (``controller.kinematics``,
+one source for which joints a chain holds, their order and ranges), with the
+MuJoCo addresses the benchmark needs beside them; the judging stays independent
+of armctl's kinematics: every solver, armctl included, is judged with MuJoCo's
+FK (``mj_kinematics``) on the compiled model, through ``chain_fk``.
 
 Coordinates ``q`` follow armctl's convention (and are exactly MuJoCo's qpos
 for hinge and slide joints): a hinge is its angle [rad], a slide its
@@ -24,33 +26,32 @@ from typing import Literal
 import mujoco
 import numpy as np
 
+from armctl.controller import chain_model
+from armctl.controller.chain_model import JointKind
+from armctl.controller.kinematics import Chain
+
 #: Sampling range [rad] of hinges without limits.
 UNLIMITED_HINGE_RANGE = (-math.pi, math.pi)
 #: Sampling range [m] of slides without limits.
 UNLIMITED_SLIDE_RANGE = (-1.0, 1.0)
 
 HINGE = int(mujoco.mjtJoint.mjJNT_HINGE)
-SLIDE = int(mujoco.mjtJoint.mjJNT_SLIDE)
-BALL = int(mujoco.mjtJoint.mjJNT_BALL)
 JointType = Literal["hinge", "slide", "ball"]
-_TYPES: dict[int, JointType] = {HINGE: "hinge", SLIDE: "slide", BALL: "ball"}
 
 
-@dataclass(frozen=True)
-class ChainJoint:
-    """One chain joint: MuJoCo id and name, type, and where it sits in q, qpos and qvel.
-
-    ``cone`` is a ball joint's largest rotation angle [rad] (None for hinge and slide).
-    """
+@dataclass(frozen=True, kw_only=True)
+class ChainJoint(chain_model.ChainJoint):
+    """One chain joint as armctl reads it (name, kind, index in q, size, ball cone [rad]) with its
+    MuJoCo id and where it sits in qpos and qvel."""
 
     id: int
-    name: str
-    type: JointType
-    index: int
-    size: int
     qpos_adr: int
     dof_adr: int
-    cone: float | None = None
+
+    @property
+    def type(self) -> JointType:
+        """``"hinge"``, ``"slide"`` or ``"ball"``."""
+        return self.kind.value  # type: ignore[return-value]
 
 
 @dataclass(frozen=True)
@@ -177,62 +178,38 @@ def chain_info(model: mujoco.MjModel, tip: str, base: str | None = None) -> Chai
     """Find the chain of hinge, slide and ball joints from ``base`` (default world) to ``tip``.
 
     ``tip`` is looked up as a site first, then as a body. Raises ``ValueError``
-    if a name is not found, the base is not an ancestor of the tip, or a free
-    joint is on the path.
+    (armctl's ``ModelError``) if a name is not found, the base is not an
+    ancestor of the tip, or a free joint is on the path.
     """
+    chain = Chain.from_model(model, tip, base)  # ModelError (a ValueError) naming what is wrong
     sid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, tip)
     if sid >= 0:
         kind: Literal["site", "body"] = "site"
         tip_id, body = sid, int(model.site_bodyid[sid])
     else:
-        bid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, tip)
-        if bid < 0:
-            raise ValueError(f"tip {tip!r} is neither a site nor a body of the model")
-        kind, tip_id, body = "body", bid, bid
-    base_id = 0
-    if base:
-        base_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, base)
-        if base_id < 0:
-            raise ValueError(f"base body {base!r} not found in the model")
-    path: list[int] = []
-    b = body
-    while b != base_id:
-        if b == 0:
-            raise ValueError(f"base body {base!r} is not an ancestor of tip {tip!r}")
-        path.append(b)
-        b = int(model.body_parentid[b])
-    path.reverse()
+        kind, tip_id = "body", mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, tip)
+        body = tip_id
+    base_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, base) if base else 0
+    path = chain_model.body_path(model, base_id, body, tip, base)
+    # the chain's joints in its q order are the path's, base to tip
+    ids = [jid for b in path for jid in range(model.body_jntadr[b], model.body_jntadr[b] + model.body_jntnum[b])]
     joints: list[ChainJoint] = []
     lower: list[float] = []
     upper: list[float] = []
     limited: list[bool] = []
-    index = 0
-    for b in path:
-        for jid in range(model.body_jntadr[b], model.body_jntadr[b] + model.body_jntnum[b]):
-            jt = int(model.jnt_type[jid])
-            name = name_of(model, mujoco.mjtObj.mjOBJ_JOINT, jid, "joint")
-            if jt not in _TYPES:
-                raise ValueError(f"joint {name!r} on the chain is a free joint; the chain needs a fixed base")
-            lim = bool(model.jnt_limited[jid])
-            if jt == BALL:
-                cone = min(float(model.jnt_range[jid][1]), math.pi) if lim else math.pi
-                joints.append(ChainJoint(jid, name, "ball", index, 3, int(model.jnt_qposadr[jid]),
-                                         int(model.jnt_dofadr[jid]), cone))
-                lower += [-cone] * 3
-                upper += [cone] * 3
-                limited += [True] * 3
-                index += 3
-                continue
-            if lim:
-                lo, hi = (float(v) for v in model.jnt_range[jid])
-            else:
-                lo, hi = UNLIMITED_HINGE_RANGE if jt == HINGE else UNLIMITED_SLIDE_RANGE
-            joints.append(ChainJoint(jid, name, _TYPES[jt], index, 1, int(model.jnt_qposadr[jid]),
-                                     int(model.jnt_dofadr[jid])))
+    for j, jid in zip(chain.joints, ids, strict=True):
+        joints.append(ChainJoint(name=j.name, kind=j.kind, index=j.index, size=j.size, cone=j.cone, id=jid,
+                                 qpos_adr=int(model.jnt_qposadr[jid]), dof_adr=int(model.jnt_dofadr[jid])))
+        s = slice(j.index, j.index + j.size)
+        lim = j.kind is JointKind.BALL or bool(model.jnt_limited[jid])
+        if lim:
+            lower += chain.lower[s].tolist()
+            upper += chain.upper[s].tolist()
+        else:
+            lo, hi = UNLIMITED_HINGE_RANGE if j.kind is JointKind.HINGE else UNLIMITED_SLIDE_RANGE
             lower.append(lo)
             upper.append(hi)
-            limited.append(lim)
-            index += 1
+        limited += [lim] * j.size
     return ChainInfo(model=model, tip=tip, tip_kind=kind, tip_id=tip_id, base_body=base_id,
                      joints=tuple(joints), lower=np.array(lower), upper=np.array(upper),
                      limited=np.array(limited, dtype=bool), bodies=tuple(path))

@@ -23,7 +23,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from armctl.drivers.errors import ModelError
 
-__all__ = ["ChainJoint", "JointKind", "Link", "read"]
+__all__ = ["ChainJoint", "JointKind", "Link", "body_path", "read"]
 
 # Constants of the fixed transforms closer than this to 0 or +-1 are snapped, so
 # that the compiled kernel drops terms of axis-permutation rotations.
@@ -138,7 +138,7 @@ def read(model: mujoco.MjModel, tips: Sequence[str], base: str | None) -> tuple[
                     f"bodies: {', '.join(_names(model, 'body'))}"
                 )
             X_bodyE = np.eye(4)
-        path = _body_path(model, base_id, body, name, base)
+        path = body_path(model, base_id, body, name, base)
         parent, X_PE = _walk(model, path, links)
         tip_frames.append((parent, X_PE @ X_bodyE))
     if not links:
@@ -163,7 +163,7 @@ def _names(model: mujoco.MjModel, kind: str) -> list[str]:
     return [mujoco.mj_id2name(model, obj, i) or f"#{i}" for i in range(count)]
 
 
-def _body_path(model: mujoco.MjModel, base_id: int, body: int, tip: str, base: str | None) -> list[int]:
+def body_path(model: mujoco.MjModel, base_id: int, body: int, tip: str, base: str | None) -> list[int]:
     """Bodies strictly below the base down to ``body``, root first."""
     path = []
     b = body

@@ -7,7 +7,6 @@ tests that need them skip cleanly where neither exists.
 
 from __future__ import annotations
 
-import os
 import tomllib
 from pathlib import Path
 
@@ -16,24 +15,10 @@ import pytest
 
 from armctl import models
 from armctl.controller.kinematics import Chain
+from benchmarks.ik import MENAGERIE, shared_arms_dir
 
-REPO = Path(__file__).resolve().parents[1]
-
-
-def shared_arms_dir() -> Path | None:
-    env = os.environ.get("ARMCTL_SHARED_ARMS")
-    for cand in ([Path(env)] if env else []) + [REPO.parent / "shared" / "arms"]:
-        if cand.is_dir():
-            return cand
-    return None
-
-
-# (file, tip, keyframe or None) of the external arms used by tests and benchmarks.
-MENAGERIE_ARMS = {
-    "so101_menagerie": ("so101_menagerie.xml", "gripperframe"),
-    "panda_menagerie": ("panda_menagerie.xml", "hand"),
-    "ur5e_menagerie": ("ur5e_menagerie.xml", "attachment_site"),
-}
+# (file, tip) of the external arms the tests use: the IK benchmark's arms.
+MENAGERIE_ARMS = {name: (file, tip) for name, (file, tip, _) in MENAGERIE.items()}
 
 
 @pytest.fixture(scope="session")
@@ -65,9 +50,7 @@ def ik_arm(request: pytest.FixtureRequest) -> tuple[Chain, np.ndarray]:
     if where == "shipped":
         path, tip, base, tool = shipped(name)
         return Chain.from_mjcf(path, tip, base), np.array(tool)
-    file, tip = MENAGERIE_ARMS[name]
-    # SO-101's gripperframe x axis is its wrist-roll axis; the others point their tool along z.
-    tool = [1.0, 0.0, 0.0] if name.startswith("so101") else [0.0, 0.0, 1.0]
+    file, tip, tool = MENAGERIE[name]
     return Chain.from_mjcf(request.getfixturevalue("shared_arms") / file, tip), np.array(tool)
 
 
