@@ -303,3 +303,20 @@ def test_unknown_tip_of_a_chain() -> None:
     chain = Chain.from_mjcf(MIXED, ("left_tip", "right_tip"))
     with pytest.raises(ModelError, match="unknown tip 'mid'; this chain's tips: left_tip, right_tip"):
         chain.fk(np.zeros(chain.n), tip="mid")
+
+
+def test_base_pose_carries_the_base_frame_chain_into_the_world() -> None:
+    """``base_pose()`` is X_WB (here a turned, offset mount), so ``base_pose() @ fk(q)`` is the tip's
+    world pose as MuJoCo computes it; identity for a chain that starts at the world."""
+    chain = Chain.from_mjcf(MIXED, "right_tip", base="mount")
+    assert np.array_equal(Chain.from_mjcf(MIXED, "right_tip").base_pose(), np.eye(4))
+    data = mujoco.MjData(chain.model)
+    site = chain.model.site("right_tip").id
+    rng = np.random.default_rng(31)
+    for _ in range(20):
+        q = chain.random(rng)
+        data.qpos[:] = chain.qpos(q)
+        mujoco.mj_kinematics(chain.model, data)
+        X_WE = chain.base_pose() @ chain.fk(q)
+        np.testing.assert_allclose(X_WE[:3, 3], data.site_xpos[site], atol=1e-12)
+        np.testing.assert_allclose(X_WE[:3, :3], data.site_xmat[site].reshape(3, 3), atol=1e-12)
