@@ -2,7 +2,16 @@
 
 This is the glue the CLI uses; every step of ``armctl move`` lives here so it
 can be tested without a terminal. Frames as in ``controller.kinematics``: W
-world, E tip, T target; positions [m], angles [rad].
+world, B the chain's base (arm.toml ``base``; W when none), E tip, T target;
+positions [m], angles [rad].
+
+Frame contract: everything an ``Arm`` takes and gives is in the world frame W,
+the frame of the MJCF, the simulation and a scene's objects: a ``Target``
+(p_WT, R_WT, the tool-axis direction), ``tip_pose`` (X_WE), the closest point
+of an unreachable target, the waypoints of a straight line. Only the chain and
+its IK work in B; ``Arm`` converts with X_WB (``Chain.base_pose``), so an arm
+whose base body is mounted away from the world's origin, or turned, reaches
+the world point it is given.
 
 Bus order vs chain order: the bus carries every servo joint (arm + gripper),
 the chain only the joints between the base and the tip. ``Arm.chain_index``
@@ -12,24 +21,22 @@ present position during a move.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-import mujoco
 import numpy as np
 from numpy.typing import ArrayLike
 
-from armctl.controller import checks, ik, loop, trajectory
+from armctl.controller import buses, cartesian, checks, ik, loop, trajectory
 from armctl.controller.config import ArmConfig, load_arm
 from armctl.controller.loop_types import Cycle, MoveReport
 from armctl.controller.kinematics import Chain
+from armctl.controller.target import Target, format_length, format_position, rot_z, within_reach_of_numbers
 from armctl.controller.userconfig import UserConfig, load_user_config
-from armctl.drivers.base import ExitPolicy, ServoBus
-from armctl.drivers.calibration import SlideCalibration
+from armctl.drivers.base import ServoBus
 from armctl.drivers.errors import ArmError, ConfigError, LimitError, ModelError
 from armctl.drivers.tables import servo_model
 
@@ -38,13 +45,6 @@ from armctl.drivers.tables import servo_model
 _IK_TIMEOUT = 0.25  # [s]
 _IK_SOLUTIONS = 8
 _POSITION_TOLERANCE = 1e-5  # [m]
-_ORIENTATION_TOLERANCE = 1e-4  # [rad] where no orientation was asked (the arm's default tool axis)
-# How close an orientation asked with --rpy/--quat/--axis must be reached, unless the user says
-# otherwise: a 5-DOF arm reaches most poses only to a fraction of a degree.
-ORIENTATION_TOLERANCE = math.radians(1.0)  # [rad]
-# No arm reaches this far [m]: a target beyond it is solved as the point this far along its
-# direction (the same closest reachable point; a 1e308 m target would overflow the solver's squares).
-_FAR = 1e3
 _CLIP_NOTICE = 1e-6  # [rad or m] a keyframe clipped by more than this into the calibrated limits is reported
 # IK first looks this fraction of each joint's range away from its limits (see Arm.solve).
 _LIMIT_MARGIN = 0.05
@@ -68,79 +68,6 @@ class RefusedError(ArmError):
 
 
 @dataclass(frozen=True)
-class Target:
-    """A tip target in the world frame.
-
-    position p_WT shape (3,) [m]; rotation R_WT shape (3, 3) or None; axis: the
-    world direction the arm's tool axis should point along, shape (3,) or None.
-    With neither rotation nor axis the arm's default IK mode applies.
-    orientation_tolerance [rad]: how close the rotation or axis must be reached.
-    """
-
-    position: np.ndarray
-    rotation: np.ndarray | None = None
-    axis: np.ndarray | None = None
-    orientation_tolerance: float = _ORIENTATION_TOLERANCE
-
-    @staticmethod
-    def parse(
-        xyz: ArrayLike,
-        *,
-        rpy: ArrayLike | None = None,
-        quat: ArrayLike | None = None,
-        axis: ArrayLike | None = None,
-        orientation_tolerance: float | None = None,
-    ) -> "Target":
-        """Build and check a target; raises ValueError naming the bad argument.
-
-        rpy: roll, pitch, yaw [rad] (R = Rz(yaw) Ry(pitch) Rx(roll)); quat: w, x, y, z;
-        orientation_tolerance [rad] for an orientation given (default ORIENTATION_TOLERANCE).
-        """
-        p = _finite(xyz, 3, "target")
-        tol = ORIENTATION_TOLERANCE if orientation_tolerance is None else float(orientation_tolerance)
-        if not (math.isfinite(tol) and 0 < tol <= math.pi):
-            raise ValueError(f"--orientation-tolerance must be within (0, 180] deg, got {math.degrees(tol):g} deg")
-        given = [name for name, v in (("--rpy", rpy), ("--quat", quat), ("--axis", axis)) if v is not None]
-        if len(given) > 1:
-            raise ValueError(f"give one of --rpy, --quat, --axis, not {' and '.join(given)}")
-        rotation = None
-        direction = None
-        if rpy is not None:
-            r, pch, y = _finite(rpy, 3, "--rpy")
-            rotation = _rz(y) @ _ry(pch) @ _rx(r)
-        elif quat is not None:
-            w, x, yq, z = _finite(quat, 4, "--quat")
-            norm = math.sqrt(w * w + x * x + yq * yq + z * z)
-            if norm < 1e-9:
-                raise ValueError("--quat must not be zero")
-            w, x, yq, z = (v / norm for v in (w, x, yq, z))
-            rotation = np.array(
-                [
-                    [1 - 2 * (yq * yq + z * z), 2 * (x * yq - z * w), 2 * (x * z + yq * w)],
-                    [2 * (x * yq + z * w), 1 - 2 * (x * x + z * z), 2 * (yq * z - x * w)],
-                    [2 * (x * z - yq * w), 2 * (yq * z + x * w), 1 - 2 * (x * x + yq * yq)],
-                ]
-            )
-        elif axis is not None:
-            a = _finite(axis, 3, "--axis")
-            n = float(np.linalg.norm(a))
-            if n < 1e-9:
-                raise ValueError("--axis must not be the zero vector")
-            direction = a / n
-        if rotation is None and direction is None:
-            return Target(p)
-        return Target(p, rotation, direction, tol)
-
-    def pose(self) -> np.ndarray:
-        """X_WT, shape (4, 4) (identity rotation when none was given)."""
-        X = np.eye(4)
-        X[:3, 3] = self.position
-        if self.rotation is not None:
-            X[:3, :3] = self.rotation
-        return X
-
-
-@dataclass(frozen=True)
 class Plan:
     """A checked move: the IK answer, the goal (bus order) and the trajectory."""
 
@@ -161,6 +88,9 @@ class Arm:
             self.chain = Chain.from_mjcf(config.mjcf, config.tip, config.base or None)
         except ModelError as e:
             raise ModelError(f"{config.path}: {e}") from e
+        self.solver = ik.Solver(self.chain)  # the chain's IK state, kept for every solve of this arm
+        self.X_WB = self.chain.base_pose()  # the chain's base in the world [m]
+        self.X_BW = np.linalg.inv(self.X_WB)
         names = list(config.joint_names)
         missing = [j for j in self.chain.joint_names if j not in names]
         self.kinematic_only = tuple(missing)
@@ -247,7 +177,7 @@ class Arm:
 
     def tip_pose(self, q_bus: ArrayLike) -> np.ndarray:
         """X_WE, shape (4, 4), for bus-order joint values [rad]."""
-        return self.chain.fk(self.chain_q(q_bus))
+        return self.X_WB @ self.chain.fk(self.chain_q(q_bus))
 
     # ------------------------------------------------------------------ IK
     def solve(
@@ -278,7 +208,9 @@ class Arm:
         and on a goal at a limit those are clipped away, so the joint sags and
         the tip ends short.
         """
-        target = _within_reach_of_numbers(target)
+        target = within_reach_of_numbers(target)
+        approach = self.X_BW[:3, :3] @ self._approach(target.position) if self.config.ik_mode == "axis" else None
+        target = target.expressed_in(self.X_BW)  # the chain solves in its base frame
         common = dict(
             position_tolerance=_POSITION_TOLERANCE,
             orientation_tolerance=target.orientation_tolerance,
@@ -293,7 +225,7 @@ class Arm:
         elif target.axis is not None:
             tries = [("axis", target.position, target.axis)]
         elif self.config.ik_mode == "axis":
-            tries = [("axis", target.position, self._approach(target.position)), ("position", target.position, None)]
+            tries = [("axis", target.position, approach), ("position", target.position, None)]
         else:
             tries = [("position", target.position, None)]
         if warm:
@@ -304,7 +236,7 @@ class Arm:
         res: ik.IKResult | None = None
         for limits in ((lower + margin, upper - margin), (lower, upper)):
             for mode, goal, axis in tries:
-                res = ik.solve(self.chain, goal, q0, mode=mode, axis=axis, limits=limits, **common)  # type: ignore[arg-type]
+                res = self.solver.solve(goal, q0, mode=mode, axis=axis, limits=limits, **common)  # type: ignore[arg-type]
                 if res.success:
                     return res, mode
         assert res is not None
@@ -323,57 +255,24 @@ class Arm:
         return lower, upper
 
     def _approach(self, p: np.ndarray) -> np.ndarray:
-        """The configured approach direction, turned about world z towards the target."""
+        """The configured approach direction (world frame), turned about world z towards the target
+        p_WT [m] as seen from the base's origin."""
         a = np.asarray(self.config.approach, dtype=float)
-        if math.hypot(p[0], p[1]) < 1e-6:
+        dx, dy = p[0] - self.X_WB[0, 3], p[1] - self.X_WB[1, 3]
+        if math.hypot(dx, dy) < 1e-6:
             return a
-        yaw = math.atan2(p[1], p[0])
-        return _rz(yaw) @ a
+        return rot_z(math.atan2(dy, dx)) @ a
 
     # ---------------------------------------------------------------- bus
-    def open_bus(
-        self,
-        port: str | None = None,
-        *,
-        speed: float | None = None,
-        exit_policy: ExitPolicy | None = None,
-        keyframe: str | None = None,
-        scene: Path | None = None,
-    ) -> ServoBus:
-        """The bus for this arm (not yet open): the simulation without a port (with a scene's objects
-        when given), else the vendor's driver."""
-        settings = self.user.settings
-        policy = exit_policy or settings.exit_policy or ExitPolicy.HOLD
-        rest = self.config.keyframe(self.config.rest)
-        port = port or settings.port
-        if port is None:
-            from armctl.drivers.sim import SimDriver
-
-            return SimDriver(
-                self.config.mjcf,
-                self.specs,
-                speed=speed or settings.speed or 1.0,
-                keyframe=keyframe or self.config.home,
-                exit_policy=policy,
-                rest_pose=rest,
-                scene=scene,
-            )
-        if self.config.vendor == "feetech":
-            from armctl.drivers.feetech import FeetechBus
-
-            return FeetechBus(
-                port, self.specs, baud=self.config.baud, protocol=self.config.protocol, exit_policy=policy, rest_pose=rest
-            )
-        from armctl.drivers.dynamixel import DynamixelBus
-
-        return DynamixelBus(port, self.specs, baud=self.config.baud, exit_policy=policy, rest_pose=rest)
+    #: ``arm.open_bus(port=None, *, speed, exit_policy, keyframe, scene)``: the bus for this arm, not yet open
+    open_bus = buses.open_bus
 
     # --------------------------------------------------------------- moves
     def plan(self, target: Target, q_present: ArrayLike, *, linear: bool = False, speed: float = 1.0) -> Plan:
         """IK, safety checks and the trajectory from the present pose; nothing moves.
 
         Raises UnreachableError (with the closest reachable distance),
-        RefusedError (collision / holding torque) or trajectory.PathError.
+        RefusedError (collision / holding torque) or cartesian.PathError.
         """
         q_present = np.asarray(q_present, dtype=float)
         result, mode = self.solve(target, self.chain_q(q_present))
@@ -393,7 +292,7 @@ class Arm:
         (no IK); nothing moves.
 
         Raises LimitError naming the first joint outside its calibrated limits, RefusedError
-        (collision at the goal or along the path, holding torque) or trajectory.PathError.
+        (collision at the goal or along the path, holding torque) or cartesian.PathError.
         """
         goal = np.asarray(goal, dtype=float)
         self.check_limits(goal)
@@ -423,7 +322,7 @@ class Arm:
         """RefusedError when the path collides."""
         # An arm that rested unpowered may lean on itself or the table: the contact it starts
         # in is allowed (not deeper), so it can move out of it.
-        tolerance = max(1e-4, self._start_penetration(q_present) + 5e-4)
+        tolerance = max(1e-4, checks.penetration(self.chain.model, self.joint_names, np.clip(q_present, self.lower, self.upper)) + 5e-4)
         problems = checks.check_path(self.chain.model, traj, self.joint_names, penetration_tolerance=tolerance)
         if problems:
             raise RefusedError("refusing to move: the path collides " + "; ".join(problems), problems)
@@ -439,7 +338,7 @@ class Arm:
         restarts: a restart could jump to another branch, which the planner
         would report as a jump rather than as the real failure.
         """
-        X_goal = self.chain.fk(result.q)
+        X_goal = self.X_WB @ self.chain.fk(result.q)  # X_WG
         X_goal[:3, 3] = target.position
         tool = np.asarray(self.config.tool_axis, dtype=float)
         kw = dict(
@@ -450,18 +349,20 @@ class Arm:
             tool_axis=tool,
         )
 
-        def solve_waypoint(X: np.ndarray, q_prev: np.ndarray) -> _BusResult:
+        def solve_waypoint(X_W: np.ndarray, q_prev: np.ndarray) -> _BusResult:
             qc = self.chain_q(q_prev)
+            # the line is planned in W (its fk is tip_pose); the chain solves in B
+            X = self.X_BW @ X_W if np.ndim(X_W) == 2 else self.X_BW[:3, :3] @ X_W + self.X_BW[:3, 3]
             if mode == "pose":
-                r = ik.solve(self.chain, X, qc, mode="pose", **kw)
+                r = self.solver.solve(X, qc, mode="pose", **kw)
             elif mode == "axis":
-                r = ik.solve(self.chain, X[:3, 3], qc, mode="axis", axis=X[:3, :3] @ tool, **kw)
+                r = self.solver.solve(X[:3, 3], qc, mode="axis", axis=X[:3, :3] @ tool, **kw)
             else:  # a position line hands over points p_WT, shape (3,), not poses
                 p = X[:3, 3] if np.ndim(X) == 2 else X
-                r = ik.solve(self.chain, p, qc, mode="position", **kw)
+                r = self.solver.solve(p, qc, mode="position", **kw)
             return _BusResult(self.bus_q(r.q, q_prev), r.success, r.position_error)
 
-        return trajectory.plan_line(
+        return cartesian.plan_line(
             q_present,
             X_goal if mode != "position" else target.position,
             solve=solve_waypoint,
@@ -471,26 +372,19 @@ class Arm:
             tool_axis=tool if mode == "axis" else None,
         )
 
-    def _start_penetration(self, q_present: np.ndarray) -> float:
-        """Deepest contact penetration [m] at the present pose (0 when free)."""
-        data = mujoco.MjData(self.chain.model)
-        data.qpos[:] = checks.full_qpos(self.chain.model, self.joint_names, np.clip(q_present, self.lower, self.upper))
-        mujoco.mj_forward(self.chain.model, data)
-        return max([0.0] + [-float(c.dist) for c in data.contact[: data.ncon]])
-
     def unreachable(self, target: Target, result: ik.IKResult, mode: str, q_seed: np.ndarray) -> UnreachableError:
         """The error for a target IK could not reach: how far the closest reachable point is,
         or, when the position itself is reachable, how far off the orientation stays."""
-        closest = self.chain.fk(result.q)[:3, 3]
-        if _within_reach_of_numbers(target) is target:
+        closest = (self.X_WB @ self.chain.fk(result.q))[:3, 3]  # p_WE
+        if within_reach_of_numbers(target) is target:
             best = self.closest_distance(target, q_seed)
         else:  # solved along its direction: the distance from the closest point found
             best = math.hypot(*(float(a) - float(b) for a, b in zip(target.position, closest)))
-        where = f"target {_fmt(target.position)} m"
+        where = f"target {format_position(target.position)} m"
         if best > 10 * _POSITION_TOLERANCE or mode == "position":
             msg = (
                 f"{where} is out of reach for {self.config.name}: the closest reachable point is "
-                f"{_length(best)} away, at {_fmt(closest)} m"
+                f"{format_length(best)} away, at {format_position(closest)} m"
             )
         else:
             what = "orientation" if mode == "pose" else "tool axis direction"
@@ -504,11 +398,15 @@ class Arm:
 
     def closest_distance(self, target: Target, q_seed: np.ndarray) -> float:
         """Distance [m] from the target position to the closest reachable tip position."""
-        res = ik.solve(
-            self.chain, _within_reach_of_numbers(target).position, q_seed, mode="position", timeout=_IK_TIMEOUT,
+        res = self.solver.solve(
+            within_reach_of_numbers(target).expressed_in(self.X_BW).position, q_seed, mode="position", timeout=_IK_TIMEOUT,
             solutions=_IK_SOLUTIONS,
         )
         return float(res.position_error)
+
+    def _amount(self, k: int, v: float) -> str:
+        """A joint value in a person's units, unsigned when positive: mm on a slide, deg on a hinge."""
+        return self.joint_value(k, v).lstrip("+")
 
     def shortfall(self, report: MoveReport) -> str:
         """Why a move ended short of its goal, from its report: the chain's joints whose last
@@ -534,12 +432,6 @@ class Arm:
         if not reasons and not report.reached and not report.interrupted:
             reasons.append(f"the joints had not settled when the settle time ran out ({report.duration:.2f} s)")
         return "; ".join(reasons)
-
-    def _amount(self, k: int, v: float) -> str:
-        """A joint value in a person's units: mm on a slide, deg on a hinge."""
-        if isinstance(self.specs[k].calibration, SlideCalibration):
-            return f"{v * 1000:.1f} mm"
-        return f"{math.degrees(v):.1f} deg"
 
     def execute(
         self,
@@ -580,51 +472,3 @@ class _BusResult:
     q: np.ndarray
     success: bool
     position_error: float
-
-
-def _within_reach_of_numbers(target: Target) -> Target:
-    """``target``, or, beyond _FAR, the point _FAR along its direction (the same orientation asked)."""
-    p = np.asarray(target.position, dtype=float)
-    if math.hypot(*p) <= _FAR:
-        return target
-    u = p / np.max(np.abs(p))  # scaled first: |p| itself may overflow
-    return dataclasses.replace(target, position=u * (_FAR / float(np.linalg.norm(u))))
-
-
-def _finite(values: ArrayLike, size: int, name: str) -> np.ndarray:
-    try:
-        a = np.asarray(values, dtype=float).reshape(-1)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"{name} must be {size} numbers, got {values!r}") from e
-    if a.size != size:
-        raise ValueError(f"{name} must be {size} numbers, got {a.size}")
-    if not np.all(np.isfinite(a)):
-        raise ValueError(f"{name} must be finite numbers, got {' '.join(f'{v:g}' for v in a)}")
-    return a
-
-
-def _fmt(v: ArrayLike) -> str:
-    """A position [m] as "(x, y, z)": 0.1 mm steps, or 3 significant digits where that would be long."""
-    return "(" + ", ".join(f"{x:.4f}" if abs(x) < 1e4 else f"{x:.3g}" for x in np.asarray(v, dtype=float)) + ")"
-
-
-def _length(d: float) -> str:
-    """A distance [m] for a message: in mm up to 10 m, else in m with 3 significant digits."""
-    if not math.isfinite(d):
-        return f"more than {np.finfo(float).max:.3g} m"
-    return f"{d * 1000:.1f} mm" if d < 10.0 else f"{d:.3g} m"
-
-
-def _rx(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]], dtype=float)
-
-
-def _ry(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]], dtype=float)
-
-
-def _rz(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], dtype=float)

@@ -33,7 +33,7 @@ from armctl.controller import (
 )
 from armctl.controller.arm import RefusedError, UnreachableError
 from armctl.controller.calibrate import CalibrationAborted
-from armctl.controller.trajectory import PathError
+from armctl.controller.cartesian import PathError
 from armctl.drivers.errors import (
     ArmError,
     CommError,

@@ -14,7 +14,8 @@ import time
 import numpy as np
 
 from armctl.controller import cli_common, cli_poses, gripper, trajectory
-from armctl.controller.arm import Arm, Target, UnreachableError
+from armctl.controller.arm import Arm, UnreachableError
+from armctl.controller.target import Target
 from armctl.controller.execute import plan_and_execute
 from armctl.controller.loop_types import Cycle
 from armctl.controller.plot import plot_move

@@ -42,7 +42,8 @@ from dataclasses import dataclass
 import numpy as np
 import ruckig
 
-from armctl.controller.arm import Arm, RefusedError, Target
+from armctl.controller.arm import Arm, RefusedError
+from armctl.controller.target import Target
 from armctl.controller.follow import Follower
 
 # Position steps a user steps through with [ and ] [m]; the default is 5 mm.

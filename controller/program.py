@@ -278,7 +278,7 @@ def plan(arms: Mapping[str, "Arm"], program: Program, q_start: Mapping[str, np.n
 def _plan_step(arm: "Arm", step: Step, q: np.ndarray, default_speed: float) -> tuple[float, np.ndarray]:
     """(duration [s], the arm's goal after it) for a move, joints, go or grip step, with its command's checks."""
     from armctl.controller import gripper, poses
-    from armctl.controller.arm import Target
+    from armctl.controller.target import Target
 
     s = step.spec
     speed = float(s.get("speed", default_speed))

@@ -45,7 +45,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from armctl.controller import follow, poses
-from armctl.controller.arm import Arm, Target
+from armctl.controller.arm import Arm
+from armctl.controller.target import Target
 from armctl.controller.execute import check_speed, control_rate, plan_and_execute
 from armctl.drivers.base import ExitPolicy, ServoBus
 from armctl.drivers.errors import ArmError, ConfigError, NotConnectedError

@@ -35,7 +35,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from armctl.controller import gripper, loop
-from armctl.controller.arm import Arm, RefusedError, Target
+from armctl.controller.arm import Arm, RefusedError
+from armctl.controller.target import Target
 from armctl.controller.follow import FollowReport, Follower, Held, _Inbox
 from armctl.controller.loop_types import Cycle
 from armctl.drivers.base import ServoBus

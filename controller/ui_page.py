@@ -32,7 +32,8 @@ from armctl.controller.execute import plan_and_execute
 from armctl.drivers.errors import ArmError, CommError, NotConnectedError, ServoFault
 
 if TYPE_CHECKING:
-    from armctl.controller.arm import Arm, Target
+    from armctl.controller.arm import Arm
+    from armctl.controller.target import Target
 
 VIEW_HZ = 30.0  # how often the page's arm follows the bus [Hz]
 TEXT_HZ = 5.0  # how often the numbers on the page are rewritten [Hz]
@@ -196,7 +197,7 @@ def judge(arm: "Arm", target: "Target", q_present: np.ndarray, q_seed: np.ndarra
     A refused target's ghost is the IK answer warm-started from ``q_seed`` (the last ghost, chain
     order), so the ghost follows the gizmo smoothly even where no move is allowed."""
     from armctl.controller.arm import RefusedError, UnreachableError
-    from armctl.controller.trajectory import PathError
+    from armctl.controller.cartesian import PathError
 
     try:
         plan = arm.plan(target, q_present)
@@ -289,7 +290,7 @@ class Page:
 
     # ---------------------------------------------------------- target -> ghost
     def _make_target(self) -> "Target":
-        from armctl.controller.arm import Target
+        from armctl.controller.target import Target
 
         tol = self.arm.user.settings.orientation_tolerance
         quat = tuple(float(v) for v in self.gizmo.wxyz) if self.orientation.value == ORIENTATIONS[1] else None

@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 import mujoco
 import numpy as np
 
-from armctl.controller import checks, ik_batch, seeds
+from armctl.controller import checks
 from armctl.controller.cli_common import arm_from
 
 if TYPE_CHECKING:
@@ -57,7 +57,7 @@ class Slice:
 
 def reach(arm: "Arm") -> float:
     """The farthest the tip gets from the base [m], over the chain's lookup table."""
-    return seeds.prepare(arm.chain).reach
+    return arm.solver.table.reach
 
 
 def _grid(lo: float, hi: float, step: float) -> np.ndarray:
@@ -93,8 +93,9 @@ def compute(arm: "Arm", *, step: float, z: float, y: float, axis: np.ndarray | N
 
 def _status(arm: "Arm", points: np.ndarray, axis: np.ndarray | None, rotation: np.ndarray | None) -> np.ndarray:
     status = np.full(len(points), UNREACHABLE)
-    near = np.flatnonzero(np.linalg.norm(points, axis=1) <= 1.02 * reach(arm))  # farther is out of reach
-    p = points[near]
+    near = np.flatnonzero(np.linalg.norm(points - arm.X_WB[:3, 3], axis=1) <= 1.02 * reach(arm))  # farther: out of reach
+    R_BW, p_BW = arm.X_BW[:3, :3], arm.X_BW[:3, 3]
+    p = points[near] @ R_BW.T + p_BW  # the grid is in the world, the chain solves in its base frame
     lower, upper = arm.ik_limits()
     # a few restarts from the lookup table's nearest configurations: a grid point they all miss is taken
     # as out of reach (a target's own `armctl ik` searches longer)
@@ -102,21 +103,21 @@ def _status(arm: "Arm", points: np.ndarray, axis: np.ndarray | None, rotation: n
                   tool_axis=arm.config.tool_axis, max_restarts=_RESTARTS)  # fmt: skip
     if rotation is not None:
         X = np.broadcast_to(np.eye(4), (len(p), 4, 4)).copy()
-        X[:, :3, :3], X[:, :3, 3] = rotation, p
-        res = ik_batch.solve_many(arm.chain, X, mode="pose", **common)
+        X[:, :3, :3], X[:, :3, 3] = R_BW @ rotation, p
+        res = arm.solver.solve_many(X, mode="pose", **common)
         q, ok = res.q, res.success
     elif axis is not None:
-        res = ik_batch.solve_many(arm.chain, p, mode="axis", axis=axis, **common)
+        res = arm.solver.solve_many(p, mode="axis", axis=R_BW @ axis, **common)
         q, ok = res.q, res.success
     else:
         if arm.config.ik_mode == "axis":
-            directions = np.array([arm._approach(x) for x in p])
-            res = ik_batch.solve_many(arm.chain, p, mode="axis", axis=directions, **common)
+            directions = np.array([arm._approach(x) for x in points[near]]) @ R_BW.T
+            res = arm.solver.solve_many(p, mode="axis", axis=directions, **common)
         else:
-            res = ik_batch.solve_many(arm.chain, p, mode="position", **common)
+            res = arm.solver.solve_many(p, mode="position", **common)
         q, ok = res.q.copy(), res.success.copy()
         if arm.config.ik_mode == "axis" and (~ok).any():  # move falls back to the position alone
-            rest = ik_batch.solve_many(arm.chain, p[~ok], mode="position", **common)
+            rest = arm.solver.solve_many(p[~ok], mode="position", **common)
             q[~ok], ok[~ok] = rest.q, rest.success
     home = arm.config.keyframe(arm.config.home)
     model = arm.chain.model
@@ -164,7 +165,7 @@ def plot(path: str | Path, arm: "Arm", slices: list[Slice], title: str) -> None:
 
 
 def cmd_workspace(args: argparse.Namespace, out: Any) -> int:
-    from armctl.controller.arm import Target
+    from armctl.controller.target import Target
 
     if getattr(args, "scene", None):
         raise ValueError("workspace does not take --scene: it checks the arm against its own model (itself and the "

@@ -7,28 +7,18 @@ tests that need them skip cleanly where neither exists.
 
 from __future__ import annotations
 
-import os
+import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+from armctl import models
+from armctl.controller.kinematics import Chain
+from benchmarks.ik import MENAGERIE, shared_arms_dir
 
-
-def shared_arms_dir() -> Path | None:
-    env = os.environ.get("ARMCTL_SHARED_ARMS")
-    for cand in ([Path(env)] if env else []) + [REPO.parent / "shared" / "arms"]:
-        if cand.is_dir():
-            return cand
-    return None
-
-
-# (file, tip, keyframe or None) of the external arms used by tests and benchmarks.
-MENAGERIE_ARMS = {
-    "so101_menagerie": ("so101_menagerie.xml", "gripperframe"),
-    "panda_menagerie": ("panda_menagerie.xml", "hand"),
-    "ur5e_menagerie": ("ur5e_menagerie.xml", "attachment_site"),
-}
+# (file, tip) of the external arms the tests use: the IK benchmark's arms.
+MENAGERIE_ARMS = {name: (file, tip) for name, (file, tip, _) in MENAGERIE.items()}
 
 
 @pytest.fixture(scope="session")
@@ -37,6 +27,31 @@ def shared_arms() -> Path:
     if path is None:
         pytest.skip("external arm models not found (set ARMCTL_SHARED_ARMS or place them in ../shared/arms)")
     return path
+
+
+def shipped(name: str) -> tuple[Path, str, str | None, list[float]]:
+    """(MJCF path, tip, base or None, tool axis) of a shipped arm, read from its arm.toml."""
+    folder = models.arm_dir(name)
+    arm = tomllib.loads((folder / "arm.toml").read_text())["arm"]
+    return folder / arm["mjcf"], arm["tip"], arm.get("base") or None, arm.get("tool_axis", [0.0, 0.0, 1.0])
+
+
+def arm_cases() -> list:
+    """Parameters of ``ik_arm``: every shipped arm, then the Menagerie arms."""
+    cases = [pytest.param(("shipped", name), id=name) for name in models.available()]
+    cases += [pytest.param(("shared", name), id=name) for name in MENAGERIE_ARMS]
+    return cases
+
+
+@pytest.fixture(params=arm_cases())
+def ik_arm(request: pytest.FixtureRequest) -> tuple[Chain, np.ndarray]:
+    """(chain, tool axis in the tip frame) of a shipped arm or a Menagerie arm (the IK tests' arms)."""
+    where, name = request.param
+    if where == "shipped":
+        path, tip, base, tool = shipped(name)
+        return Chain.from_mjcf(path, tip, base), np.array(tool)
+    file, tip, tool = MENAGERIE[name]
+    return Chain.from_mjcf(request.getfixturevalue("shared_arms") / file, tip), np.array(tool)
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:

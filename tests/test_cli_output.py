@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from benchmarks.armctl_cli import TipFK, armctl_command, armctl_env, outside, run_armctl
-from armctl.controller.arm import Target
+from armctl.controller.target import Target
 from armctl.controller.config import load_arm
 from armctl.controller.kinematics import Chain
 from armctl.sim.launch import start_bus
