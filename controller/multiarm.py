@@ -45,7 +45,7 @@ SWITCH_INTERVAL_S = 0.0005
 @dataclass
 class _Move:
     session: "Session"
-    plan: Any  # q_present -> JointTrajectory (raises on a refusal)
+    plan: Any  # q_present -> Plan or JointTrajectory (raises on a refusal)
     goal_tip: np.ndarray | None
     label: str
 
@@ -94,7 +94,8 @@ def run(moves: list[_Move]) -> list["MoveResult"]:
         m.plan(m.session.bus.read_positions())
     for m in moves:
         m.session.bus.torque(True)
-    trajectories = [m.plan(m.session.bus.read_positions()) for m in moves]
+    planned = [m.plan(m.session.bus.read_positions()) for m in moves]  # Plan or JointTrajectory
+    trajectories = [getattr(p, "trajectory", p) for p in planned]
     duration = max(t.duration for t in trajectories)
     trajectories = [dataclasses.replace(t, duration=duration) for t in trajectories]
     stop = threading.Event()
