@@ -15,7 +15,6 @@ from pathlib import Path
 import numpy as np
 
 from armctl.controller.arm import Arm
-from armctl.controller.config import load_arm
 from armctl.controller.target import Target
 from armctl.sim.launch import BusHandle, start_bus
 from benchmarks.armctl_cli import TipFK, popen_armctl, run_armctl
