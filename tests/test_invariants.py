@@ -33,7 +33,7 @@ from armctl.controller.config import load_arm
 from armctl.controller.userconfig import Settings, write_user_config
 from armctl.controller.loop import run as run_loop
 from armctl.drivers.base import ExitPolicy, RetryPolicy
-from armctl.drivers.errors import ArmError, CommError, LimitError
+from armctl.drivers.errors import ArmError, LimitError
 from armctl.sim.launch import BusHandle, start_bus
 
 TICK = 2 * math.pi / 4096
@@ -156,7 +156,9 @@ def test_goals_on_the_wire_stay_inside_the_limits_and_within_max_step(scenario, 
                     outcome = type(e).__name__
                     handle.clear()
                     r = getattr(e, "report", None)
-                    if r is not None and r.cycles and not isinstance(e, CommError):  # the loop wrote a hold
+                    # the loop wrote a hold: after a fault the fresh joints stop where they are (a silent servo's
+                    # CommError too: its joint keeps the plan's position, the others hold where they stand)
+                    if r is not None and r.cycles:
                         h = np.clip(r.final_positions + r.trim + arm.sag_offset(r.final_positions), bus.lower, bus.upper)
                         prev = r.history.commanded[-1]
                         hold = {s.id: (float(prev[i]), float(h[i])) for i, s in enumerate(arm.specs)}
