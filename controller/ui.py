@@ -76,14 +76,19 @@ def run(args: argparse.Namespace, out: "Out") -> int:
                                        verbose=False)
         solver: threading.Thread | None = None
         try:
-            page = Page(server, arm, solver_arm, q)
+            page = Page(server, arm, solver_arm, q, poses)
+            scene = None
+            if cli_common._SCENE is not None:
+                from armctl.controller.ui_panels import SceneView
+
+                scene = SceneView(server, cli_common._SCENE.path, arm)
             page.show_present(q)
             shown = "127.0.0.1" if args.host in ("0.0.0.0", "::") else args.host
             out.say(f"armctl ui: http://{shown}:{server.get_port()} ({arm.config.name}, "
                     f"{'port ' + (args.port or arm.user.settings.port) if (args.port or arm.user.settings.port) else 'simulation'}); Ctrl-C ends")
             solver = threading.Thread(target=page.solve_forever, args=(quit,), name="armctl-ui-solver", daemon=True)
             solver.start()
-            serve(page, bus, arm, rate, quit, poses)
+            serve(page, bus, arm, rate, quit, poses, scene)
         finally:
             quit.set()
             if solver is not None:  # a daemon thread still inside MuJoCo while Python shuts down can crash it
@@ -100,6 +105,8 @@ def add_parser(sub: Any, add_rate: Any) -> argparse.ArgumentParser:
     p.add_argument("--arm", help="arm name or arm.toml path (default $ARMCTL_ARM or so101)")
     p.add_argument("--config", help="user settings/calibration file (default $ARMCTL_CONFIG or ~/.config/armctl/<arm>.toml)")
     p.add_argument("--port", help="serial port of the servo bus (default: the simulation)")
+    p.add_argument("--scene", metavar="FILE",
+                   help="the simulation with a scene's objects, drawn on the page: a shipped scene (cube) or an MJCF file")
     p.add_argument("--http-port", type=int, default=HTTP_PORT_DEFAULT,
                    help=f"the page's TCP port (default {HTTP_PORT_DEFAULT}; the next free one if taken)")
     p.add_argument("--host", default="127.0.0.1",

@@ -213,7 +213,7 @@ def judge(arm: "Arm", target: "Target", q_present: np.ndarray, q_seed: np.ndarra
 class Page:
     """The page's controls and what they ask for (``work``: ("move", Target) / ("home", None))."""
 
-    def __init__(self, server: Any, arm: "Arm", solver_arm: "Arm", q_present: np.ndarray) -> None:
+    def __init__(self, server: Any, arm: "Arm", solver_arm: "Arm", q_present: np.ndarray, poses: Any = None) -> None:
         self.server = server
         self.arm = arm
         self.solver_arm = solver_arm
@@ -251,6 +251,9 @@ class Page:
         with gui.add_folder("Present"):
             self.status = gui.add_markdown("idle")
             self.numbers = gui.add_markdown("")
+        from armctl.controller.ui_panels import Panels  # the side panels import this module's drawing
+
+        self.panels = Panels(server, arm, self.work, poses, self.present) if poses is not None else None
 
         @self.gizmo.on_update
         def _(_: Any) -> None:
@@ -372,8 +375,12 @@ def _rpy(R: np.ndarray) -> tuple[float, float, float]:
 
 
 # ------------------------------------------------------------------ serving
-def serve(page: Page, bus: Any, arm: "Arm", rate: float, quit: threading.Event, poses: Any) -> None:
-    """The main thread: follow the bus at VIEW_HZ and run what the page asks for, until ``quit``."""
+def serve(page: Page, bus: Any, arm: "Arm", rate: float, quit: threading.Event, poses: Any,
+          scene: Any = None) -> None:
+    """The main thread: follow the bus at VIEW_HZ and run what the page asks for, until ``quit``;
+    ``scene``: a ``ui_panels.SceneView`` whose objects follow the simulation."""
+    from armctl.controller.ui_panels import run_work
+
     last_text = 0.0
     follow = _Follow(bus, page.present)
     while not quit.is_set():
@@ -381,18 +388,22 @@ def serve(page: Page, bus: Any, arm: "Arm", rate: float, quit: threading.Event, 
             what, target = page.work.get(timeout=1.0 / VIEW_HZ)
         except queue.Empty:
             page.show_present(follow.read())
+            if scene is not None:
+                scene.update(getattr(bus, "world", None))
             if time.monotonic() - last_text > 1.0 / TEXT_HZ:
                 page.show_numbers()
                 last_text = time.monotonic()
             continue
         page.status.content = f"{what}: planning ..."
         try:
-            page.status.content = _move(page, bus, arm, rate, quit, what, target, poses)
+            page.status.content = run_work(page, bus, arm, rate, quit, what, target, poses)
         except (CommError, ServoFault, NotConnectedError):
             raise  # a bus fault ends armctl ui (exit 3), the arm held by the bus's exit policy
         except (ArmError, ValueError) as e:  # refused, unreachable, not reached: shown, nothing ends
             page.status.content = f"**{what} refused**: {_one_line(e)}"
         page.show_numbers()
+        if page.panels is not None:
+            page.panels.set_sliders(page.present)
         page.retarget()
         follow = _Follow(bus, page.present)  # where the move left the arm
 
@@ -436,34 +447,27 @@ def _present(bus: Any, tries: int = 5) -> np.ndarray:
     return np.asarray(bus.read_state().positions, dtype=float)
 
 
-def _move(page: Page, bus: Any, arm: "Arm", rate: float, quit: threading.Event, what: str,
-          target: "Target | None", poses: Any) -> str:
-    """One Move or Home with ``armctl move`` / ``armctl home``'s plan and checks (refusals raise
-    before anything is sent); returns the line the page shows."""
-    if what == "move":
-        assert target is not None
-
-        def plan(q: np.ndarray) -> Any:
-            return arm.plan(target, q)
-        goal_tip = target.position
-    else:
-        goal = poses.resolve(arm, arm.config.home).q
-
-        def plan(q: np.ndarray) -> Any:
-            return arm.plan_joints(goal, q)
-        goal_tip = arm.tip_pose(goal)[:3, 3]
-
+def move(page: Page, bus: Any, arm: "Arm", rate: float, quit: threading.Event, what: str,
+         plan: Any, goal_tip: np.ndarray) -> str:
+    """One move with its command's plan and checks (``plan``: q -> the checked plan; refusals raise
+    before anything is sent), the live plot fed on the way; returns the line the page shows."""
     def moving(_plan: Any) -> None:
         page.moving = True
+        if page.panels is not None:
+            page.panels.start_trace()
 
     def on_cycle(c: Any) -> None:
         page.show_present(c.measured)
+        if page.panels is not None:
+            page.panels.tick(c.commanded, c.measured)
 
     try:
         report = plan_and_execute(arm, bus, plan, rate_hz=rate, read=lambda: _present(bus), before_stream=moving,
                                   on_cycle=on_cycle, stop_event=_Either(quit, page.stop)).report  # type: ignore[arg-type]
     finally:
         page.moving = False
+        if page.panels is not None:
+            page.panels.redraw()
     time.sleep(0.05)
     q_end = _present(bus)
     page.show_present(q_end)

@@ -662,6 +662,29 @@ def _sts(key: str, model_number: int, *, max_voltage: int) -> ControlTable:
     )
 
 
+def _scs(key: str, model_number: int) -> ControlTable:
+    """An SCS-series servo (big-endian, 1024 steps over 300 deg, no homing offset, no sync read)."""
+    return ControlTable(
+        model_key=key,
+        model_number=model_number,
+        vendor=Vendor.FEETECH,
+        endian="big",
+        size=71,
+        registers=_table(
+            _feetech(model_number=model_number, big_endian=True, max_position=1023, max_voltage=90, min_voltage=40,
+                     pid=(15, 0, 0), has_offset=False)
+        ),
+        ticks_per_turn=1024 * 360.0 / 300.0,  # 1024 steps over 300°
+        position_max=1023,
+        wraps=False,
+        units=Units(velocity=2.0 * math.pi / (1024 * 360.0 / 300.0), acceleration=0.0, current=0.0065),
+        baud_rates=FEETECH_BAUD_RATES,
+        error_bits=FEETECH_ERROR_BITS,
+        operating_modes=frozenset({0}),
+        position_modes=frozenset({0}),
+    )
+
+
 TABLES: Mapping[str, ControlTable] = MappingProxyType(
     {
         "xl330-m288": _dxl_x("xl330-m288", 1200, _XL330, current=0.001, velocity_limit=445, **_XL330_FIGURES),
@@ -678,25 +701,7 @@ TABLES: Mapping[str, ControlTable] = MappingProxyType(
         # STS3250; the 7.4 V part (C001) ships with 8.0 V (Feetech STS memory table default 80).
         "sts3215": _sts("sts3215", 777, max_voltage=140),
         "sts3250": _sts("sts3250", 2825, max_voltage=140),
-        "scs0009": ControlTable(
-            model_key="scs0009",
-            model_number=1284,
-            vendor=Vendor.FEETECH,
-            endian="big",
-            size=71,
-            registers=_table(
-                _feetech(model_number=1284, big_endian=True, max_position=1023, max_voltage=90, min_voltage=40,
-                         pid=(15, 0, 0), has_offset=False)
-            ),
-            ticks_per_turn=1024 * 360.0 / 300.0,  # 1024 steps over 300°
-            position_max=1023,
-            wraps=False,
-            units=Units(velocity=2.0 * math.pi / (1024 * 360.0 / 300.0), acceleration=0.0, current=0.0065),
-            baud_rates=FEETECH_BAUD_RATES,
-            error_bits=FEETECH_ERROR_BITS,
-            operating_modes=frozenset({0}),
-            position_modes=frozenset({0}),
-        ),
+        "scs0009": _scs("scs0009", 1284),
     }
 )
 

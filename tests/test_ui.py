@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from armctl.controller.config import load_arm
 from browser import Browser, chromium_path
 from benchmarks.armctl_cli import TipFK, armctl_command, armctl_env, outside, popen_armctl
 from armctl.sim.launch import BusHandle, start_bus
@@ -232,6 +233,18 @@ def _wait_ready(b: Browser, p: np.ndarray) -> None:
     b.wait_for(f"{PAGE_TEXT}.includes({shown!r})", timeout=30)
 
 
+def _open_folder(b: Browser, title: str) -> None:
+    """Click a side panel's folder title open (the folders start closed)."""
+    # the deepest element whose text is the title alone: the folder's header (viser: a Mantine Paper)
+    assert b.evaluate(f"(() => {{ const all = [...document.querySelectorAll('div')].filter(e => "
+                      f"(e.innerText || '').trim() === '{title}'); const e = all[all.length - 1]; if (e) e.click(); "
+                      f"return !!e; }})()"), f"no {title} folder"
+    time.sleep(0.5)
+    b.evaluate(f"(() => {{ const all = [...document.querySelectorAll('div')].filter(e => "
+               f"(e.innerText || '').trim().startsWith('{title}')); all[all.length - 1].scrollIntoView(); }})()")
+    time.sleep(0.5)
+
+
 def _press(b: Browser, label: str) -> None:
     assert b.evaluate(f"(() => {{ const e = [...document.querySelectorAll('button')].find(e => e.innerText.trim() === "
                       f"'{label}'); if (e) e.click(); return !!e; }})()"), f"no {label} button on the page"
@@ -282,6 +295,23 @@ def test_ui_page_shows_the_arm_and_moves_it_to_a_typed_target(ui_on_bus: tuple[B
         _keep(f"ui-{arm}.png", shot)
         _check_arm_drawn(_png(shot), arm, bus.q(), _scene_right(b), "the page after Move")
 
+        # the live plot of that move: the commanded (blue) and measured (red) lines drawn
+        _open_folder(b, "Plot")
+        shot = _steady_screenshot(b)
+        _keep(f"ui-plot-{arm}.png", shot)
+        plot = _png(shot)
+        for rgb, name in (((0x1F, 0x77, 0xB4), "commanded"), ((0xD6, 0x27, 0x28), "measured")):
+            near = np.all(np.abs(plot.astype(int) - np.array(rgb)) < 40, axis=-1)
+            assert near.sum() > 150, f"the plot's {name} line is not on the page ({near.sum()} pixels of its colour)"
+
+        # the gripper panel: Close, as `armctl grip close` (closed on nothing: the jaws meet)
+        _open_folder(b, "Gripper")
+        k = list(load_arm(arm).joint_names).index("gripper")
+        before = float(bus.q()[k])
+        _press(b, "Close")
+        b.wait_for(f"{PAGE_TEXT}.includes('grip close: closed on nothing')", timeout=60)
+        assert float(_settled(bus, 10.0)[k]) < before - 0.05, "Close did not close the jaws (physics)"
+
         # Stop: a long move, stopped soon after it starts, ends short of its goal and holds still
         far = np.array([0.15, -0.18, 0.10])
         _set_target(b, far)
@@ -302,8 +332,6 @@ def test_ui_page_shows_the_arm_and_moves_it_to_a_typed_target(ui_on_bus: tuple[B
         assert all(bus.truth()["torque_enabled"]), "torque went off on Stop"
 
         # Home: the home keyframe, as `armctl home`
-        from armctl.controller.config import load_arm
-
         config = load_arm(arm)
         home = tip(config.keyframe(config.home))
         _press(b, "Home")
