@@ -399,10 +399,12 @@ class SerialServoBus(SerialTransactions):
         b_start, b_len = self._span([Reg.PRESENT_VOLTAGE, Reg.PRESENT_TEMPERATURE])
         a = self._sync_read(a_start, a_len, "hardware error status")
         b = self._sync_read(b_start, b_len, "present input voltage")
+        reported = {s.id: _unique(m.decode_errors(field_of(m, Reg.HARDWARE_ERROR, a_start, a[s.id].params))
+                                  + self._status_byte_errors(a[s.id].error, m)) for s, m in zip(self.servos, self.models)}
+        confirmed = self._confirm_faults({sid: w for sid, w in reported.items() if w})
         out = []
         for s, m in zip(self.servos, self.models):
-            words = m.decode_errors(field_of(m, Reg.HARDWARE_ERROR, a_start, a[s.id].params))
-            words = _unique(words + self._status_byte_errors(a[s.id].error, m))
+            words = confirmed.get(s.id, ())
             out.append(
                 ServoStatus(
                     joint=s.joint,
@@ -436,13 +438,16 @@ class SerialServoBus(SerialTransactions):
         if error is not None:
             self.stats.retries += 1  # the servos left out are asked again next tick
             self.stats.by_kind["poll hardware error status"] = self.stats.by_kind.get("poll hardware error status", 0) + 1
+        reported = {sid: _unique(self._model_of(sid).decode_errors(field_of(self._model_of(sid), Reg.HARDWARE_ERROR,
+                                                                              start, rep.params))
+                                 + self._status_byte_errors(rep.error, self._model_of(sid))) for sid, rep in got.items()}
+        confirmed = self._confirm_faults({sid: w for sid, w in reported.items() if w})  # a forged bit is read again
         out = []
         for s, m in zip(self.servos, self.models):
             rep = got.get(s.id)
             if rep is None:
                 continue
-            words = m.decode_errors(field_of(m, Reg.HARDWARE_ERROR, start, rep.params))
-            words = _unique(words + self._status_byte_errors(rep.error, m))
+            words = confirmed.get(s.id, ())
             torque = bool(field_of(m, Reg.TORQUE_ENABLE, start, rep.params))
             out.append(ServoStatus(joint=s.joint, id=s.id, errors=words, torque_enabled=torque))
         return out

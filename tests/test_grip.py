@@ -320,7 +320,8 @@ def grasp_offset(arm: str, q: np.ndarray) -> tuple[np.ndarray, float, float]:
     return n * (r + opening(s) / 2 - across), below, jaw_angle(arm, float(q[cfg.joint_names.index(g.joint)]))
 
 
-@pytest.mark.parametrize("arm", ARMS)
+# One arm in the suite (18 s a run): the Koch's grip over the bus is the peg and width tests' (CI's budget)
+@pytest.mark.parametrize("arm", ["so101"])
 def test_closing_on_the_scenes_cube_over_the_bus_reports_its_width(arm: str, tmp_path: Path) -> None:
     """On ``armctl sim-bus --arm ARM --scene cube``: ``armctl move X Y Z --axis 0 0 -1`` above the cube,
     ``armctl grip 45``, down with ``--linear`` around it, ``armctl grip close --json``: "holding an object
