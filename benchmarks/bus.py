@@ -60,7 +60,7 @@ import serial  # noqa: E402
 from armctl.controller.config import load_arm  # noqa: E402
 from armctl.controller.loop import run  # noqa: E402
 from armctl.controller.trajectory import JointLimits, JointTrajectory, plan_joint_move  # noqa: E402
-from armctl.drivers.errors import ArmError  # noqa: E402
+from armctl.models.errors import ArmError  # noqa: E402
 from armctl.drivers.serialbus import SerialServoBus  # noqa: E402
 from armctl.drivers.serialport import latency_timer_ms  # noqa: E402
 from armctl.drivers.tables import Reg  # noqa: E402

@@ -61,7 +61,7 @@ from benchmarks.bus import machine_info  # noqa: E402
 from benchmarks.armctl_cli import TipFK, run_armctl  # noqa: E402
 from armctl.controller.arm import Arm, RefusedError, UnreachableError  # noqa: E402
 from armctl.controller.target import Target  # noqa: E402
-from armctl.drivers.errors import ArmError  # noqa: E402
+from armctl.models.errors import ArmError  # noqa: E402
 from armctl.sim.launch import BusHandle, start_bus  # noqa: E402
 
 ARMS = ("so101", "koch")

@@ -37,7 +37,7 @@ from armctl.controller.kinematics import Chain
 from armctl.controller.target import Target, format_length, format_position, rot_z, within_reach_of_numbers
 from armctl.controller.userconfig import UserConfig, load_user_config
 from armctl.drivers.base import ServoBus
-from armctl.drivers.errors import ArmError, ConfigError, LimitError, ModelError
+from armctl.models.errors import ArmError, ConfigError, LimitError, ModelError
 from armctl.drivers.tables import servo_model
 
 # IK settings for commanding a real arm: a generous budget (one solve per move)
@@ -264,7 +264,7 @@ class Arm:
         return rot_z(math.atan2(dy, dx)) @ a
 
     # ---------------------------------------------------------------- bus
-    #: ``arm.open_bus(port=None, *, speed, exit_policy, keyframe, scene)``: the bus for this arm, not yet open
+    #: ``arm.open_bus(port=None, *, real_time_factor, exit_policy, keyframe, scene)``: the bus for this arm, not yet open
     open_bus = buses.open_bus
 
     # --------------------------------------------------------------- moves

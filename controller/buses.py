@@ -25,14 +25,14 @@ def open_bus(
     arm: BusOwner,
     port: str | None = None,
     *,
-    speed: float | None = None,
+    real_time_factor: float | None = None,
     exit_policy: ExitPolicy | None = None,
     keyframe: str | None = None,
     scene: Path | None = None,
 ) -> ServoBus:
     """The bus for ``arm`` (not yet open): the simulation without a port (with a scene's objects when
     given), else the vendor's driver. Unset arguments come from the user's settings (port, exit
-    policy, speed), then from arm.toml (home, rest)."""
+    policy, real-time factor of the simulation), then from arm.toml (home, rest)."""
     config, specs, settings = arm.config, arm.specs, arm.user.settings
     policy = exit_policy or settings.exit_policy or ExitPolicy.HOLD
     rest = config.keyframe(config.rest)
@@ -43,7 +43,7 @@ def open_bus(
         return SimDriver(
             config.mjcf,
             specs,
-            speed=speed or settings.speed or 1.0,
+            real_time_factor=real_time_factor or settings.real_time_factor or 1.0,
             keyframe=keyframe or config.home,
             exit_policy=policy,
             rest_pose=rest,

@@ -30,7 +30,7 @@ import numpy as np
 from armctl.controller.config import ArmConfig
 from armctl.controller.userconfig import Calibration, JointOverride
 from armctl.drivers.calibration import around_zero, in_one_turn
-from armctl.drivers.errors import ArmError, ConfigError
+from armctl.models.errors import ArmError, ConfigError
 
 # What the zero pose looks like, for the shipped arms (models/README.md); other
 # arms get the automatic description from their MJCF only.

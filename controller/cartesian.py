@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from armctl.controller.trajectory import JointLimits, JointTrajectory, as_joints, min_jerk_duration
-from armctl.drivers.errors import ArmError
+from armctl.models.errors import ArmError
 
 __all__: Sequence[str] = ("IKResultLike", "LineOptions", "PathError", "PathProblem", "plan_line")
 

@@ -21,7 +21,7 @@ import mujoco
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from armctl.drivers.errors import ModelError
+from armctl.models.errors import ModelError
 
 __all__ = ["ChainJoint", "JointKind", "Link", "body_path", "read"]
 

@@ -30,7 +30,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from armctl.controller.trajectory import Trajectory
-from armctl.drivers.errors import ModelError
+from armctl.models.errors import ModelError
 
 
 def full_qpos(model: mujoco.MjModel, joint_names: Sequence[str], q: ArrayLike, qpos: ArrayLike | None = None) -> np.ndarray:

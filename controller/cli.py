@@ -34,7 +34,7 @@ from armctl.controller import (
 from armctl.controller.arm import RefusedError, UnreachableError
 from armctl.controller.calibrate import CalibrationAborted
 from armctl.controller.cartesian import PathError
-from armctl.drivers.errors import (
+from armctl.models.errors import (
     ArmError,
     CommError,
     ConfigError,

@@ -30,7 +30,7 @@ from armctl.controller.arm import Arm
 from armctl.controller.userconfig import RATE_HZ_DEFAULT, RATE_RANGE_HZ
 from armctl.controller.execute import check_speed, control_rate
 from armctl.controller.loop_types import MoveReport
-from armctl.drivers.errors import ConfigError
+from armctl.models.errors import ConfigError
 from armctl.drivers.serialport import USB_SERIAL_SYSFS, latency_warning
 from armctl.models import scene_path
 
@@ -197,7 +197,7 @@ def warn_latency(port: str) -> None:
 def open_bus(arm: Arm, port: str | None, out: Out, *, real_time_factor: float | None = None,
              **kw: Any) -> Iterator["ServoBus"]:
     """The arm's bus, open; on a serial port, the latency warning and the driver's warnings go to stderr.
-    ``real_time_factor``: the simulation's sim time per wall time (default ``[settings] speed``, else 1)."""
+    ``real_time_factor``: the simulation's sim time per wall time (default ``[settings] real_time_factor``, else 1)."""
     port = port or arm.user.settings.port
     if port:
         warn_latency(port)
@@ -206,7 +206,7 @@ def open_bus(arm: Arm, port: str | None, out: Out, *, real_time_factor: float | 
             raise ValueError(f"--scene is for the simulation, not the bus on {port}: "
                              f"serve the scene with armctl sim-bus --scene {_SCENE.given}")
         kw["scene"] = _SCENE.path
-    with arm.open_bus(port, speed=real_time_factor, **kw) as bus:
+    with arm.open_bus(port, real_time_factor=real_time_factor, **kw) as bus:
         for w in getattr(bus, "warnings", ()):
             if w != getattr(bus, "latency_warning", None):
                 warn(w)

@@ -20,7 +20,7 @@ from armctl.controller.execute import plan_and_execute
 from armctl.controller.loop_types import Cycle
 from armctl.controller.plot import plot_move
 from armctl.drivers.base import ExitPolicy
-from armctl.drivers.errors import ServoFault
+from armctl.models.errors import ServoFault
 
 
 def _target(args: argparse.Namespace, arm: Arm) -> Target:

@@ -16,7 +16,7 @@ from typing import Any
 
 from armctl.controller import program as prog
 from armctl.controller.multiarm import together
-from armctl.drivers.errors import ConfigError
+from armctl.models.errors import ConfigError
 
 
 def run(sessions: Mapping[str, Any], planned: list[prog.PlannedStep], default_speed: float = 1.0, on_step: Any = None,

@@ -42,8 +42,8 @@ from armctl.controller.tomlcheck import (
 from armctl.controller.userconfig import CALIBRATION_KEYS, Calibration, JointOverride, coerce_calibration
 from armctl.drivers.base import ServoSpec
 from armctl.drivers.calibration import for_servo
-from armctl.drivers.errors import ConfigError
-from armctl.drivers.tables import servo_model
+from armctl.models.errors import ConfigError
+from armctl.drivers.tables import DYNAMIXEL_BAUD, FEETECH_BAUD, servo_model
 from armctl.models import armtoml
 
 IKMode = Literal["position", "axis", "pose"]
@@ -53,11 +53,9 @@ VELOCITY_FRACTION = 0.8  # default max velocity: this fraction of the no-load sp
 ACCELERATION_TIME = 0.2  # [s] default max acceleration reaches max velocity in this time
 
 PROTOCOLS: Mapping[str, tuple[str, ...]] = MappingProxyType({"feetech": ("sts", "scs"), "dynamixel": ("2.0",)})
+# The rates the servos' Baud Rate register can hold (the drivers' table).
 BAUDS: Mapping[str, tuple[int, ...]] = MappingProxyType(
-    {
-        "feetech": (1_000_000, 500_000, 250_000, 128_000, 115_200, 76_800, 57_600, 38_400, 19_200),
-        "dynamixel": (9_600, 57_600, 115_200, 1_000_000, 2_000_000, 3_000_000, 4_000_000, 4_500_000),
-    }
+    {"feetech": tuple(FEETECH_BAUD), "dynamixel": tuple(DYNAMIXEL_BAUD)}
 )
 IK_MODES = ("position", "axis", "pose")
 

@@ -32,7 +32,7 @@ import numpy as np
 
 from armctl.controller.config import ArmConfig, GripperConfig
 from armctl.drivers.base import ServoBus
-from armctl.drivers.errors import ConfigError
+from armctl.models.errors import ConfigError
 from armctl.drivers.tables import servo_model
 
 Action = Literal["open", "close", "width"]

@@ -43,7 +43,7 @@ import numpy as np
 import ruckig
 
 from armctl.controller.arm import Arm, RefusedError
-from armctl.controller.target import Target
+from armctl.controller.target import Target, rot_z
 from armctl.controller.follow import Follower
 
 # Position steps a user steps through with [ and ] [m]; the default is 5 mm.
@@ -179,7 +179,7 @@ class Jogger(Follower):
             d = X[:3, :3] @ d
         p, p_new = X[:3, 3], X[:3, 3] + d
         turn = _azimuth(p_new) - _azimuth(p)
-        tool = _rz(turn) @ self._tool_axis(X)
+        tool = rot_z(turn) @ self._tool_axis(X)
         frame = "tool" if self.tool_frame else "base"
         self._step(key, f"{key.value} {abs(amount) * 1000:g} mm ({frame} frame)", Target(p_new, axis=tool), Target(p_new))
 
@@ -289,11 +289,6 @@ def _next_step(step: float, direction: int) -> float:
 
 def _azimuth(p: np.ndarray) -> float:
     return math.atan2(float(p[1]), float(p[0])) if math.hypot(float(p[0]), float(p[1])) > 1e-6 else 0.0
-
-
-def _rz(a: float) -> np.ndarray:
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def _rotation(axis: np.ndarray, angle: float) -> np.ndarray:

@@ -49,7 +49,7 @@ from numpy.typing import ArrayLike, NDArray
 from armctl.controller import chain_kernel, chain_model
 from armctl.controller.chain_model import ChainJoint, JointKind, Link
 from armctl.controller.codegen import Emitter, Entry
-from armctl.drivers.errors import ModelError
+from armctl.models.errors import ModelError
 
 __all__ = ["Chain"]
 

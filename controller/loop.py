@@ -91,7 +91,7 @@ from armctl.controller.loop_cycle import Interrupted, Loop
 from armctl.controller.loop_types import Cycle, MoveReport, OnlineSource
 from armctl.controller.trajectory import Trajectory
 from armctl.drivers.base import ServoBus
-from armctl.drivers.errors import ArmError
+from armctl.models.errors import ArmError
 
 
 class LoopOptions(TypedDict, total=False):

@@ -19,7 +19,7 @@ from numpy.typing import ArrayLike
 from armctl.controller.loop_types import Cycle, History, MoveReport, OnlineSource, Phase, TrackingError
 from armctl.controller.trajectory import Trajectory
 from armctl.drivers.base import ServoBus, ServoStatus
-from armctl.drivers.errors import ArmError, CommError, ServoFault
+from armctl.models.errors import ArmError, CommError, ServoFault
 
 # A settle with ``tip_distance`` trims until the tip, by FK of the encoder readings, is this close
 # to the goal's [m]: inside a 1 mm tolerance with room for the readings, each up to half a tick

@@ -9,7 +9,7 @@ from typing import Literal, Protocol
 
 import numpy as np
 
-from armctl.drivers.errors import ArmError
+from armctl.models.errors import ArmError
 
 Phase = Literal["move", "settle", "stop"]
 

@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from armctl.controller import checks
-from armctl.drivers.errors import ConfigError
+from armctl.models.errors import ConfigError
 
 if TYPE_CHECKING:
     from armctl.controller.arm import Arm

@@ -24,7 +24,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from armctl.controller.userconfig import POSE_NAME, POSE_NAME_RULE, write_poses
-from armctl.drivers.errors import ConfigError, LimitError
+from armctl.models.errors import ConfigError, LimitError
 
 if TYPE_CHECKING:
     from armctl.controller.arm import Arm

@@ -55,7 +55,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from armctl.drivers.errors import ArmError, ConfigError
+from armctl.models.errors import ArmError, ConfigError
 
 if TYPE_CHECKING:
     from armctl.controller.arm import Arm

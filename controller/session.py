@@ -15,7 +15,7 @@ holds already keeps its goal), the arm is held when the ``with`` block ends (the
 the "hold" exit policy unless told otherwise) and it is released only by ``release()``. A serial
 port is locked against other armctl processes while the session is open (the drivers' port lock).
 
-Errors are the ``armctl`` command's, as exceptions (``armctl.drivers.errors.ArmError`` and its
+Errors are the ``armctl`` command's, as exceptions (``armctl.models.errors.ArmError`` and its
 subclasses): ``UnreachableError`` / ``RefusedError`` (nothing moved), ``NotReachedError`` (the move
 ran and ended short; it carries the result), ``LimitError`` / ``ConfigError`` / ``ValueError`` for
 bad input, ``CommError`` / ``ServoFault`` for bus faults. Ctrl-C during a move decelerates the arm to
@@ -49,7 +49,7 @@ from armctl.controller.arm import Arm
 from armctl.controller.target import Target
 from armctl.controller.execute import check_speed, control_rate, plan_and_execute
 from armctl.drivers.base import ExitPolicy, ServoBus
-from armctl.drivers.errors import ArmError, ConfigError, NotConnectedError
+from armctl.models.errors import ArmError, ConfigError, NotConnectedError
 
 if TYPE_CHECKING:
     from armctl.controller.gripper import GripResult
@@ -336,7 +336,7 @@ def connect(
         rate_hz: control-loop rate [Hz] (default ``[settings] rate_hz``, else 100).
         tolerance: tip error counted as reached [m].
         exit_policy: what closing does to the arm: "hold" (default), "torque-off" or "rest".
-        real_time_factor: the simulation's sim time per wall time (default ``[settings] speed``, else 1),
+        real_time_factor: the simulation's sim time per wall time (default ``[settings] real_time_factor``, else 1),
             for port None; not ``speed``, the fraction of the joints' velocity limits a move takes.
 
     Returns:
@@ -347,7 +347,7 @@ def connect(
     """
     a = Arm.load(arm, config)
     rate = control_rate(rate_hz, a)
-    bus = a.open_bus(port, exit_policy=ExitPolicy(exit_policy), speed=real_time_factor)
+    bus = a.open_bus(port, exit_policy=ExitPolicy(exit_policy), real_time_factor=real_time_factor)
     bus.open()
     try:
         why = a.uncalibrated(bus.read_positions(), bus.limit_margin)

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from armctl.drivers.errors import ConfigError
+from armctl.models.errors import ConfigError
 from armctl.models import armtoml
 
 

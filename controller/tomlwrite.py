@@ -17,7 +17,7 @@ from typing import Any
 
 import tomli_w
 
-from armctl.drivers.errors import ConfigError
+from armctl.models.errors import ConfigError
 
 
 def _check_finite(data: Mapping[str, Any]) -> None:

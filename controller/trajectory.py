@@ -32,7 +32,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import ArrayLike
 
-from armctl.drivers.errors import LimitError
+from armctl.models.errors import LimitError
 
 # Peaks of the min-jerk profile's derivatives on tau in [0, 1]:
 # s'(1/2) = 15/8 and |s''(1/2 -+ sqrt(3)/6)| = 10/sqrt(3).

@@ -20,7 +20,7 @@ import ipaddress
 import threading
 from typing import TYPE_CHECKING, Any
 
-from armctl.drivers.errors import ConfigError
+from armctl.models.errors import ConfigError
 
 if TYPE_CHECKING:
     from armctl.controller.cli_common import Out

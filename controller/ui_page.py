@@ -29,7 +29,7 @@ import numpy as np
 
 from armctl.controller import checks
 from armctl.controller.execute import plan_and_execute
-from armctl.drivers.errors import ArmError, CommError, NotConnectedError, ServoFault
+from armctl.models.errors import ArmError, CommError, NotConnectedError, ServoFault
 
 if TYPE_CHECKING:
     from armctl.controller.arm import Arm

@@ -23,7 +23,7 @@ writes it (``armctl calibrate``)::
     port = "/dev/ttyACM0"
     exit_policy = "hold"     # "hold" | "torque-off" | "rest"
     rate_hz = 100.0          # control-loop rate [Hz], within RATE_RANGE_HZ
-    speed = 1.0              # simulation speed (sim time per wall time)
+    real_time_factor = 1.0   # the simulation's sim time per wall time (no --port)
     orientation_tolerance_deg = 1.0   # how close an asked tip orientation must be [deg]
     [poses.over_cube]        # armctl pose save over_cube: every servo joint [rad] ([m] on a slide)
     shoulder_pan = 0.12
@@ -48,12 +48,12 @@ from typing import Any
 from armctl.controller.tomlcheck import check_direction, check_int, check_keys, check_number, check_str, in_file, read_toml, type_name
 from armctl.controller.tomlwrite import write_toml
 from armctl.drivers.base import ExitPolicy
-from armctl.drivers.errors import ConfigError
+from armctl.models.errors import ConfigError
 
 EXIT_POLICIES = tuple(p.value for p in ExitPolicy)
 
 CALIBRATION_KEYS = ("zero_ticks", "direction", "lower", "upper")
-SETTINGS_KEYS = ("port", "exit_policy", "rate_hz", "speed", "orientation_tolerance_deg")
+SETTINGS_KEYS = ("port", "exit_policy", "rate_hz", "real_time_factor", "orientation_tolerance_deg")
 # The control loop's rate: below 10 Hz the goals step too coarsely to track a trajectory; above
 # 1 kHz no serial bus answers a sync read in time (every tick would overrun).
 RATE_RANGE_HZ = (10.0, 1000.0)
@@ -129,13 +129,13 @@ def _as_override(joint: object, value: object) -> JointOverride:
 @dataclass(frozen=True)
 class Settings:
     """User settings; None = not set. port: serial device; rate_hz: loop rate [Hz];
-    speed: simulation speed [sim s per wall s]; orientation_tolerance: how close an
+    real_time_factor: the simulation's sim time per wall time; orientation_tolerance: how close an
     asked tip orientation must be reached [rad] (the file gives it in degrees)."""
 
     port: str | None = None
     exit_policy: ExitPolicy | None = None
     rate_hz: float | None = None
-    speed: float | None = None
+    real_time_factor: float | None = None
     orientation_tolerance: float | None = None
 
 
@@ -224,7 +224,8 @@ def load_user_config(arm_name: str, path: str | Path | None = None, *, missing_o
         port=check_str(p, "[settings]", "port", s["port"]) if "port" in s else None,
         exit_policy=ExitPolicy(check_str(p, "[settings]", "exit_policy", s["exit_policy"], EXIT_POLICIES)) if "exit_policy" in s else None,
         rate_hz=check_number(p, "[settings]", "rate_hz", s["rate_hz"], positive=True) if "rate_hz" in s else None,
-        speed=check_number(p, "[settings]", "speed", s["speed"], positive=True) if "speed" in s else None,
+        real_time_factor=check_number(p, "[settings]", "real_time_factor", s["real_time_factor"], positive=True)
+        if "real_time_factor" in s else None,
         orientation_tolerance=_check_orientation_tolerance(p, s["orientation_tolerance_deg"])
         if "orientation_tolerance_deg" in s
         else None,
@@ -271,7 +272,7 @@ def _settings_items(settings: Settings) -> list[tuple[str, object]]:
         "port": settings.port,
         "exit_policy": settings.exit_policy,
         "rate_hz": settings.rate_hz,
-        "speed": settings.speed,
+        "real_time_factor": settings.real_time_factor,
         "orientation_tolerance_deg": None
         if settings.orientation_tolerance is None
         else math.degrees(settings.orientation_tolerance),

@@ -28,7 +28,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from armctl.drivers.calibration import JointCalibration
-from armctl.drivers.errors import (
+from armctl.models.errors import (
     ArmError,
     CommError,
     LimitError,

@@ -26,7 +26,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from armctl.drivers.errors import ConfigError, LimitError
+from armctl.models.errors import ConfigError, LimitError
 from armctl.drivers.tables import servo_model
 
 

@@ -64,7 +64,7 @@ import dynamixel_sdk as dxl
 import numpy as np
 
 from armctl.drivers.base import ServoSpec
-from armctl.drivers.errors import ArmError, CommError, PortError
+from armctl.models.errors import ArmError, CommError, PortError
 from armctl.drivers.handshake import Discovery, ask_each, identify, ping_notes
 from armctl.drivers.packets import ALERT_BIT, DXL_PING_SLOT_MS, INST_PING, INST_REBOOT, DynamixelPackets, Reply
 from armctl.drivers.serialbus import SerialOptions, SerialServoBus

@@ -53,7 +53,7 @@ from typing import Literal, Unpack
 import scservo_sdk as scs
 
 from armctl.drivers.base import Sample, ServoBus, ServoSpec
-from armctl.drivers.errors import CommError, ConfigError, ServoFault
+from armctl.models.errors import CommError, ConfigError, ServoFault
 from armctl.drivers.handshake import Discovery, ask_each, identify, ping_notes
 from armctl.drivers.packets import INST_READ, FeetechPackets, Reply
 from armctl.drivers.serialbus import SerialOptions, SerialServoBus

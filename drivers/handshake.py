@@ -18,7 +18,7 @@ from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from armctl.drivers.errors import CommError, HandshakeError
+from armctl.models.errors import CommError, HandshakeError
 from armctl.drivers.serialport import LATENCY_PROBES, measured_latency_ms
 from armctl.drivers.tables import Reg, Register, model_key_by_number
 

@@ -17,7 +17,7 @@ from contextlib import contextmanager
 from typing import Any
 
 from armctl.drivers.base import RetryPolicy, retrying
-from armctl.drivers.errors import CommError, PortError
+from armctl.models.errors import CommError, PortError
 from armctl.drivers.packets import DXL_PING_SLOT_MS, INST_READ, INST_WRITE, PACKETS, Reply, Vendor
 from armctl.drivers.serialport import exclusive_port_handler, latency_timer_ms
 

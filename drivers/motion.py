@@ -13,7 +13,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from armctl.drivers.base import ServoBus
-from armctl.drivers.errors import ConfigError
+from armctl.models.errors import ConfigError
 
 
 def per_joint(values: ArrayLike | None, n: int, name: str) -> np.ndarray | None:

@@ -30,7 +30,7 @@ from typing import Any, ClassVar, Literal
 import dynamixel_sdk as dxl
 import scservo_sdk as scs
 
-from armctl.drivers.errors import CommError
+from armctl.models.errors import CommError
 
 Vendor = Literal["dynamixel", "feetech"]
 

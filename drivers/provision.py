@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from armctl.drivers.base import ServoBus
-from armctl.drivers.errors import ArmError, CommError, ConfigError
+from armctl.models.errors import ArmError, CommError, ConfigError
 from armctl.drivers.link import Link
 from armctl.drivers.packets import INST_PING, DynamixelPackets, Vendor
 from armctl.drivers.tables import (
@@ -78,7 +78,7 @@ class FoundServo:
 
     @property
     def model_name(self) -> str:
-        """e.g. "sts3215 (777)", or "model 1234" when the number is not in the tables."""
+        """The model as a user reads it: "<model key> (<model number>)", or "model <number>" when the tables do not know it."""
         return f"{self.model} ({self.model_number})" if self.model else f"model {self.model_number}"
 
     def as_dict(self) -> dict[str, Any]:

@@ -30,7 +30,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from armctl.drivers.base import BusOptions, JointState, Sample, ServoSpec, ServoStatus
-from armctl.drivers.errors import CommError, ConfigError, PortError, ServoFault
+from armctl.models.errors import CommError, ConfigError, PortError, ServoFault
 from armctl.drivers.handshake import Discovery, configure, configure_ram, handshake, measure_latency_ms
 from armctl.drivers.motion import glide_to, per_joint
 from armctl.drivers.packets import Reply

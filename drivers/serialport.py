@@ -43,7 +43,7 @@ from typing import Any, TypeVar
 
 import serial
 
-from armctl.drivers.errors import PortError
+from armctl.models.errors import PortError
 
 USB_SERIAL_SYSFS = Path("/sys/bus/usb-serial/devices")
 

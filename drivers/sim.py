@@ -5,7 +5,7 @@ on hardware, with the MuJoCo arm and its servo firmware behind it.
 
 ::
 
-    with SimDriver("models/so101/so101.xml", servos, speed=1.0) as bus:
+    with SimDriver("models/so101/so101.xml", servos, real_time_factor=1.0) as bus:
         bus.torque(True)
         bus.write_goals(bus.read_positions() + 0.1)
 
@@ -13,7 +13,7 @@ Positions are the world's joint angles (the physics truth, there are no
 ticks); velocities [rad/s]; loads are the motor torque as a fraction of the
 servo's stall torque. A latched servo error makes ``read_state`` raise
 ServoFault exactly like the serial drivers; ``status()`` reports it;
-``reboot()`` clears it. The world runs in a background thread at ``speed`` x
+``reboot()`` clears it. The world runs in a background thread at ``real_time_factor`` x
 real time while the driver is open and stops when it closes (a world passed
 in that was already running is left running).
 """
@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from armctl.drivers.base import ExitPolicy, JointState, RetryPolicy, ServoBus, ServoSpec, ServoStatus
-from armctl.drivers.errors import ConfigError, HandshakeError, ModelError, ServoFault
+from armctl.models.errors import ConfigError, HandshakeError, ModelError, ServoFault
 from armctl.drivers.motion import glide_to, per_joint
 from armctl.drivers.tables import ALL_MODELS, Reg
 from armctl.sim.world import World
@@ -37,7 +37,7 @@ class SimDriver(ServoBus):
     """Servos of a simulated arm.
 
     mjcf: the arm's MJCF [path]; servos: joints in bus order (MJCF joint names,
-    servo model keys); speed: sim time per wall time while open; keyframe:
+    servo model keys); real_time_factor: sim time per wall time while open; keyframe:
     initial pose; world: an existing World to drive instead of building one
     (its joints must be the servos' joints, in order); max_velocity [rad/s] /
     max_acceleration [rad/s^2], shape (n,): the servos' motion profile; scene: an MJCF whose objects are
@@ -49,7 +49,7 @@ class SimDriver(ServoBus):
         mjcf: str | Path | None,
         servos: Sequence[ServoSpec],
         *,
-        speed: float = 1.0,
+        real_time_factor: float = 1.0,
         keyframe: str | None = None,
         world: World | None = None,
         timestep: float | None = None,
@@ -61,9 +61,9 @@ class SimDriver(ServoBus):
         scene: str | Path | None = None,
     ) -> None:
         super().__init__(servos, exit_policy=exit_policy, rest_pose=rest_pose, retry=retry)
-        if not speed > 0:
-            raise ConfigError(f"speed must be > 0 (sim time per wall time), got {speed!r}")
-        self.speed = float(speed)
+        if not real_time_factor > 0:
+            raise ConfigError(f"real_time_factor must be > 0 (sim time per wall time), got {real_time_factor!r}")
+        self.real_time_factor = float(real_time_factor)
         joints = [s.joint for s in self.servos]
         motors = [s.model for s in self.servos]
         if world is None:
@@ -87,7 +87,7 @@ class SimDriver(ServoBus):
         self._index = {s.id: i for i, s in enumerate(self.servos)}
 
     def __repr__(self) -> str:
-        return f"SimDriver({str(self.world.mjcf)!r}, {len(self.servos)} servos, speed={self.speed})"
+        return f"SimDriver({str(self.world.mjcf)!r}, {len(self.servos)} servos, real_time_factor={self.real_time_factor})"
 
     # ----------------------------------------------------------- lifecycle
     def _connect(self) -> None:
@@ -108,7 +108,7 @@ class SimDriver(ServoBus):
                     profile_acceleration=None if self._amax is None else float(self._amax[i]),
                 )
         if not self.world.running:
-            self.world.start(self.speed)
+            self.world.start(self.real_time_factor)
             self._started_world = True
 
     def _disconnect(self) -> None:

@@ -28,7 +28,7 @@ from dataclasses import dataclass
 from types import MappingProxyType
 from typing import Literal
 
-from armctl.drivers.errors import ConfigError
+from armctl.models.errors import ConfigError
 
 RPM = 2.0 * math.pi / 60.0  # [rad/s] per rev/min
 
@@ -291,8 +291,9 @@ DYNAMIXEL_MODELS: Mapping[str, ServoModel] = MappingProxyType(
     }
 )
 
+# Baud Rate(8) of the X series: value per rate [bit/s] (ROBOTIS e-Manual, XL430-W250 / XL330-M288).
 DYNAMIXEL_BAUD = MappingProxyType(
-    {9600: 0, 57600: 1, 115200: 2, 1_000_000: 3, 2_000_000: 4, 3_000_000: 5, 4_000_000: 6}
+    {9600: 0, 57600: 1, 115200: 2, 1_000_000: 3, 2_000_000: 4, 3_000_000: 5, 4_000_000: 6, 4_500_000: 7}
 )
 
 
@@ -332,31 +333,13 @@ def _sts_series() -> Mapping[Reg, Register]:
 
 
 def _scs_series() -> Mapping[Reg, Register]:
-    """Feetech SCS memory table (big-endian; no homing offset; Lock at 48)."""
-    return MappingProxyType(
-        {
-            Reg.FIRMWARE: _r(0, 1, eeprom=True),
-            Reg.MODEL_NUMBER: _r(3, 2, eeprom=True),
-            Reg.ID: _r(5, 1, eeprom=True),
-            Reg.BAUD_RATE: _r(6, 1, eeprom=True),
-            Reg.RETURN_DELAY: _r(7, 1, eeprom=True),
-            Reg.STATUS_RETURN_LEVEL: _r(8, 1, eeprom=True),
-            Reg.MIN_POSITION_LIMIT: _r(9, 2, eeprom=True),
-            Reg.MAX_POSITION_LIMIT: _r(11, 2, eeprom=True),
-            Reg.TORQUE_ENABLE: _r(40, 1),
-            Reg.ACCELERATION: _r(41, 1),
-            Reg.GOAL_POSITION: _r(42, 2, _SM, 15),
-            Reg.GOAL_SPEED: _r(46, 2, _SM, 15),
-            Reg.LOCK: _r(48, 1),
-            Reg.PRESENT_POSITION: _r(56, 2, _SM, 15),
-            Reg.PRESENT_VELOCITY: _r(58, 2, _SM, 15),
-            Reg.PRESENT_LOAD: _r(60, 2, _SM, 10),
-            Reg.PRESENT_VOLTAGE: _r(62, 1),
-            Reg.PRESENT_TEMPERATURE: _r(63, 1),
-            Reg.HARDWARE_ERROR: _r(65, 1),
-            Reg.MOVING: _r(66, 1),
-        }
-    )
+    """Feetech SCS memory table: the STS one without Homing Offset, Operating Mode and Torque Limit, and
+    Lock at 48 (big-endian on the wire; the packets layer orders the bytes)."""
+    sts = dict(_sts_series())
+    for reg in (Reg.HOMING_OFFSET, Reg.OPERATING_MODE, Reg.TORQUE_LIMIT):
+        del sts[reg]
+    sts[Reg.LOCK] = _r(48, 1)
+    return MappingProxyType(sts)
 
 
 # Status register (65) and the status byte of every reply share these bits.
@@ -403,6 +386,7 @@ FEETECH_MODELS: Mapping[str, ServoModel] = MappingProxyType(
     }
 )
 
+# Baud rate (address 6) of the STS/SCS series: value per rate [bit/s] (Feetech STS3215 memory table).
 FEETECH_BAUD = MappingProxyType(
     {1_000_000: 0, 500_000: 1, 250_000: 2, 128_000: 3, 115200: 4, 76800: 5, 57600: 6, 38400: 7}
 )

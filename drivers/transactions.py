@@ -36,7 +36,7 @@ from typing import Any, ClassVar, Unpack
 import serial
 
 from armctl.drivers.base import BusOptions, ServoBus, ServoSpec
-from armctl.drivers.errors import ArmError, CommError, ConfigError, PortError
+from armctl.models.errors import ArmError, CommError, ConfigError, PortError
 from armctl.drivers.packets import INST_READ, INST_WRITE, PacketLayer, Reply, Vendor
 from armctl.drivers.tables import Reg, Register, ServoModel, encode, field_of, servo_model
 

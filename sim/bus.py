@@ -204,7 +204,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m armctl.sim.bu
     ap = parser_class(prog=prog, description=__doc__.split("\n\n")[0], epilog=_HAND_HELP,
                       formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--arm", default="so101", help="arm name under models/, or a folder / arm.toml path")
-    ap.add_argument("--speed", type=_positive, default=1.0, help="simulation real-time factor (> 0, default 1)")
+    ap.add_argument("--real-time-factor", type=_positive, default=1.0, help="simulation real-time factor (> 0, default 1)")
     ap.add_argument("--factory-zeros", choices=("nominal", "random"), default="nominal",
                     help="raw ticks at q=0 and mount signs: arm.toml's (nominal) or random (needs calibration)")
     ap.add_argument("--seed", type=_natural, default=0,
@@ -293,7 +293,7 @@ def main(argv: Sequence[str] | None = None, prog: str = "python -m armctl.sim.bu
             control.close()
         return 2
     sys.setswitchinterval(0.0005)  # the wire thread answers within ~1 ms while physics runs
-    world.start(args.speed)
+    world.start(args.real_time_factor)
     if control is not None:
         control.start()
     server = threading.Thread(target=bus.serve_forever, name="sim-bus-wire", daemon=True)

@@ -246,7 +246,7 @@ class HandCommands:
         ramp = self.hand._ramp
         assert ramp is not None
         end_move = ramp.t0 + ramp.duration
-        deadline = time.monotonic() + (ramp.duration + SETTLE_TIMEOUT) / max(self._speed(), 1e-3) + 1.0
+        deadline = time.monotonic() + (ramp.duration + SETTLE_TIMEOUT) / max(self._real_time_factor(), 1e-3) + 1.0
         push = np.zeros(len(goal), dtype=bool)
         push[list(pushing)] = True
         while True:
@@ -269,13 +269,13 @@ class HandCommands:
                                  f"{self._show(i, float(goal[i]))}" for i in bad) + f" ({why})"
             time.sleep(0.01)
 
-    def _speed(self) -> float:
+    def _real_time_factor(self) -> float:
         stats = getattr(self.world, "stats", None)
-        return float(getattr(stats, "speed", 0.0) or 1.0)
+        return float(getattr(stats, "real_time_factor", 0.0) or 1.0)
 
     def _dwell(self) -> None:
         t0 = self.world.snapshot().t
-        deadline = time.monotonic() + SWEEP_DWELL / max(self._speed(), 1e-3) + 1.0
+        deadline = time.monotonic() + SWEEP_DWELL / max(self._real_time_factor(), 1e-3) + 1.0
         while self.world.snapshot().t < t0 + SWEEP_DWELL and time.monotonic() < deadline:
             time.sleep(0.01)
 

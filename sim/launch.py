@@ -12,7 +12,7 @@ written and fault injection::
         port = bus.port               # e.g. "/dev/pts/4": open it like /dev/ttyUSB0
         truth = bus.truth()           # physics: truth["q"] [rad], torque_enabled, errors
 
-``start_bus(arm="so101", *, factory_zeros="nominal", seed=0, speed=1.0,
+``start_bus(arm="so101", *, factory_zeros="nominal", seed=0, real_time_factor=1.0,
 faults=(), wire_timing=False, baud=None, servos=None, factory_new=(),
 keyframe=None, extra_args=(), timeout=30.0) -> BusHandle``
 
@@ -21,7 +21,7 @@ keyframe=None, extra_args=(), timeout=30.0) -> BusHandle``
 - factory_zeros: ``"nominal"`` (raw ticks at q=0 and mount signs as in
   arm.toml) or ``"random"`` (seeded by ``seed``; each joint's range stays
   inside 0..4095; signs random too: a driver must calibrate).
-- speed: simulation real-time factor.
+- real_time_factor: sim time per wall time.
 - faults: fault specs as in :mod:`sim.faults`, e.g. ``("silent:id=3:after=1.5",)``.
 - wire_timing: replies also wait for the bytes' time on the wire.
 - baud: every servo's baud rate [bit/s] instead of arm.toml's; servos: only
@@ -206,22 +206,28 @@ class BusHandle:
     def wait_until(self, pred: Callable[[dict[str, Any]], bool], timeout: float = 5.0,
                    interval: float = 0.02) -> dict[str, Any]:
         """Poll the truth until ``pred(truth)``; returns it, or raises ``TimeoutError`` with the last one."""
-        end = time.monotonic() + timeout
-        while True:
-            t = self.truth()
-            if pred(t):
-                return t
-            if time.monotonic() > end:
-                raise TimeoutError(f"condition not met within {timeout} s; last truth: {t}")
-            time.sleep(interval)
+        return wait_for(self.truth, pred, timeout, interval)
 
 
-def start_bus(arm: str = "so101", *, factory_zeros: str = "nominal", seed: int = 0, speed: float = 1.0,
+def wait_for(truth: Callable[[], dict[str, Any]], pred: Callable[[dict[str, Any]], bool], timeout: float = 5.0,
+             interval: float = 0.02) -> dict[str, Any]:
+    """Call ``truth()`` until ``pred`` holds for its answer; returns it, or raises ``TimeoutError`` with the last one."""
+    end = time.monotonic() + timeout
+    while True:
+        t = truth()
+        if pred(t):
+            return t
+        if time.monotonic() > end:
+            raise TimeoutError(f"condition not met within {timeout} s; last truth: {t}")
+        time.sleep(interval)
+
+
+def start_bus(arm: str = "so101", *, factory_zeros: str = "nominal", seed: int = 0, real_time_factor: float = 1.0,
               faults: Sequence[str] = (), wire_timing: bool = False, baud: int | None = None,
               servos: Sequence[str] | None = None, factory_new: Sequence[str] = (),
               keyframe: str | None = None, extra_args: Sequence[str] = (), timeout: float = 30.0) -> BusHandle:
     """Launch ``armctl sim-bus`` for ``arm``; returns a :class:`BusHandle` once the port is up."""
-    args = ["--arm", arm, "--factory-zeros", factory_zeros, "--seed", str(seed), "--speed", str(speed)]
+    args = ["--arm", arm, "--factory-zeros", factory_zeros, "--seed", str(seed), "--real-time-factor", str(real_time_factor)]
     for f in faults:
         args += ["--fault", f]
     if wire_timing:

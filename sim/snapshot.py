@@ -61,7 +61,7 @@ class WorldStats:
     overruns: int
     lag: float
     running: bool
-    speed: float
+    real_time_factor: float
 
 
 def bank_snapshot(b: ServoBank, g: np.ndarray, words: dict[int, frozenset[str]], *, t: float, q: np.ndarray,

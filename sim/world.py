@@ -120,7 +120,7 @@ class World:
         self._steps = 0
         self._overruns = 0
         self._lag = 0.0
-        self._speed = 0.0
+        self._real_time_factor = 0.0
         self.max_lag = 0.1  # [s] of sim time the background thread may fall behind before dropping it
         self._mask_words: dict[int, frozenset[str]] = {}
         self._renderer: OffscreenRenderer | None = None
@@ -397,20 +397,20 @@ class World:
         """True while the background thread of :meth:`start` steps the world."""
         return self._thread is not None and self._thread.is_alive()
 
-    def start(self, speed: float = 1.0) -> None:
-        """Step in a background thread keeping sim time = speed × wall time.
+    def start(self, real_time_factor: float = 1.0) -> None:
+        """Step in a background thread keeping sim time = real_time_factor × wall time.
 
         If the physics cannot keep up (behind by more than ``max_lag`` [s] of
         sim time), the lag is dropped and ``stats.overruns`` counts it; readers
         are never blocked.
         """
-        if not (math.isfinite(speed) and speed > 0.0):
-            raise ValueError(f"speed must be > 0, got {speed!r}")
+        if not (math.isfinite(real_time_factor) and real_time_factor > 0.0):
+            raise ValueError(f"real_time_factor must be > 0, got {real_time_factor!r}")
         if self.running:
             raise RuntimeError("the world is already running")
         self._stop.clear()
-        self._speed = float(speed)
-        self._thread = threading.Thread(target=self._run, args=(float(speed),), name="sim-world", daemon=True)
+        self._real_time_factor = float(real_time_factor)
+        self._thread = threading.Thread(target=self._run, args=(float(real_time_factor),), name="sim-world", daemon=True)
         self._thread.start()
 
     def stop(self) -> None:
@@ -420,13 +420,13 @@ class World:
             self._thread.join()
         self._thread = None
 
-    def _run(self, speed: float) -> None:
+    def _run(self, real_time_factor: float) -> None:
         dt = self.model.opt.timestep
         wall0 = time.perf_counter()
         sim0 = self.data.time
         batch = max(1, int(0.005 / dt))  # steps between clock checks (~5 ms sim)
         while not self._stop.is_set():
-            target = sim0 + speed * (time.perf_counter() - wall0)
+            target = sim0 + real_time_factor * (time.perf_counter() - wall0)
             behind = target - self.data.time
             self._lag = max(behind, 0.0)
             if behind > self.max_lag:
@@ -436,7 +436,7 @@ class World:
                 continue
             n = min(int(behind / dt), batch)
             if n <= 0:
-                time.sleep(min(dt / speed, 0.002))
+                time.sleep(min(dt / real_time_factor, 0.002))
                 continue
             with self._phys_lock:
                 for _ in range(n):
@@ -446,7 +446,7 @@ class World:
     def stats(self) -> WorldStats:
         """Step and real-time counters."""
         return WorldStats(steps=self._steps, overruns=self._overruns, lag=self._lag,
-                          running=self.running, speed=self._speed if self.running else 0.0)
+                          running=self.running, real_time_factor=self._real_time_factor if self.running else 0.0)
 
     def __enter__(self) -> "World":
         return self
@@ -477,15 +477,15 @@ class World:
             write_png(path, img)
         return img
 
-    def viewer(self, speed: float = 1.0) -> None:
+    def viewer(self, real_time_factor: float = 1.0) -> None:
         """Open MuJoCo's interactive viewer (needs a display) and run until it is closed.
 
-        Steps the world in the background at ``speed`` if it is not running already.
+        Steps the world in the background at ``real_time_factor`` if it is not running already.
         """
         require_display()
         started = not self.running
         if started:
-            self.start(speed)
+            self.start(real_time_factor)
         try:
             run_viewer(self.model, self.data, self._phys_lock)
         finally:

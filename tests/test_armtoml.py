@@ -13,7 +13,7 @@ import pytest
 from benchmarks.armctl_cli import run_armctl
 from armctl import models
 from armctl.controller.config import load_arm
-from armctl.drivers.errors import ConfigError
+from armctl.models.errors import ConfigError
 from armctl.models import armtoml
 from armctl.sim.bus import load_arm as sim_load_arm
 

@@ -19,7 +19,7 @@ from armctl.drivers.calibration import (
     from_lerobot,
     read_lerobot,
 )
-from armctl.drivers.errors import ConfigError, LimitError
+from armctl.models.errors import ConfigError, LimitError
 from armctl.drivers.tables import (
     DYNAMIXEL_MODELS,
     FEETECH_MODELS,

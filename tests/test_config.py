@@ -24,7 +24,7 @@ from armctl.controller.userconfig import (
 )
 from armctl.drivers.base import ExitPolicy
 from armctl.drivers.calibration import JointCalibration, SlideCalibration
-from armctl.drivers.errors import ConfigError
+from armctl.models.errors import ConfigError
 from armctl.drivers.tables import servo_model
 
 SO101_XML = models.arm_dir("so101") / "so101.xml"
@@ -359,7 +359,7 @@ zero_ticks = 1500
 port = "/dev/ttyACM0"
 exit_policy = "torque-off"
 rate_hz = 50
-speed = 2.0
+real_time_factor = 2.0
 """
 
 
@@ -367,7 +367,7 @@ def test_user_calibration_overrides_zero_direction_and_limits(tmp_path):
     p = write(tmp_path, USER, "so101.toml")
     user = load_user_config("so101", p)
     assert user.path == p and user.exists
-    assert user.settings == Settings(port="/dev/ttyACM0", exit_policy=ExitPolicy.TORQUE_OFF, rate_hz=50.0, speed=2.0)
+    assert user.settings == Settings(port="/dev/ttyACM0", exit_policy=ExitPolicy.TORQUE_OFF, rate_hz=50.0, real_time_factor=2.0)
     arm = load_arm("so101")
     specs = {s.joint: s for s in arm.servo_specs(user.calibration)}
     pan = specs["shoulder_pan"].calibration
@@ -414,7 +414,7 @@ def test_missing_user_file_is_an_empty_config(tmp_path, monkeypatch):
         ("[calibration.shoulder_pan]\noffset = 3\n", "[calibration.shoulder_pan]: unknown key 'offset'; allowed keys: zero_ticks, direction, lower, upper"),
         ("[settings]\nexit_policy = 'drop'\n", "[settings] key 'exit_policy': expected one of 'hold', 'torque-off', 'rest', got 'drop'"),
         ("[settings]\nrate_hz = 0\n", "[settings] key 'rate_hz': expected a positive number, got 0"),
-        ("[settings]\nbaud = 57600\n", "[settings]: unknown key 'baud'; allowed keys: port, exit_policy, rate_hz, speed"),
+        ("[settings]\nbaud = 57600\n", "[settings]: unknown key 'baud'; allowed keys: port, exit_policy, rate_hz, real_time_factor"),
         ("colour = 1\n", "unknown key 'colour'; allowed keys: arm, calibration, settings"),
         ("[settings\n", "not valid TOML"),
     ],
@@ -482,9 +482,9 @@ def test_write_refuses_another_arms_file(tmp_path):
 
 
 def test_joint_names_needing_quotes_round_trip(tmp_path):
-    p = write_user_config(tmp_path / "a.toml", "odd", {"joint 1.a": JointOverride(zero_ticks=5)}, Settings(speed=0.5))
+    p = write_user_config(tmp_path / "a.toml", "odd", {"joint 1.a": JointOverride(zero_ticks=5)}, Settings(real_time_factor=0.5))
     user = load_user_config("odd", p)
-    assert user.calibration["joint 1.a"].zero_ticks == 5 and user.settings.speed == 0.5
+    assert user.calibration["joint 1.a"].zero_ticks == 5 and user.settings.real_time_factor == 0.5
 
 
 def test_config_modules_keep_lerobot_out():

@@ -28,12 +28,12 @@ import numpy as np
 import pytest
 import scservo_sdk
 import serial
-from armctl.sim.launch import BusHandle, start_bus
+from armctl.sim.launch import BusHandle, start_bus, wait_for
 
 from armctl.drivers.base import ExitPolicy, RetryPolicy, ServoBus, ServoSpec
 from armctl.drivers.calibration import JointCalibration, from_lerobot
 from armctl.drivers.dynamixel import DynamixelBus
-from armctl.drivers.errors import CommError, ConfigError, HandshakeError, LimitError, PortError, ServoFault
+from armctl.models.errors import CommError, ConfigError, HandshakeError, LimitError, PortError, ServoFault
 from armctl.drivers.feetech import FeetechBus
 from armctl.drivers.packets import DynamixelPackets, FeetechPackets
 from armctl.drivers.serialport import latency_warning, open_port_handler, open_serial
@@ -89,14 +89,7 @@ class Rig:
         return [s.joint for s in self.specs].index(joint)
 
     def wait(self, pred: Callable[[dict[str, Any]], bool], timeout: float = 10.0) -> dict[str, Any]:
-        end = time.monotonic() + timeout
-        while True:
-            t = self.truth()
-            if pred(t):
-                return t
-            if time.monotonic() > end:
-                raise AssertionError(f"physics never met the condition within {timeout} s: q = {t['q']}")
-            time.sleep(0.02)
+        return wait_for(self.truth, pred, timeout)
 
     def settle(self, bus: ServoBus, goal: np.ndarray, tol: float = HALF_DEGREE) -> dict[str, Any]:
         return self.wait(lambda t: bool(np.max(np.abs(np.array(t["q"]) - goal)) < tol))
@@ -142,7 +135,7 @@ def sim_rig() -> tuple[Rig, World]:
         return {"q": s.q.tolist(), "torque_enabled": s.torque_enabled.tolist(), "errors": [sorted(e) for e in s.errors]}
 
     def make(specs_: list[ServoSpec] | None = None, **kw: Any) -> ServoBus:
-        return SimDriver(None, specs_ or specs, world=world, speed=SPEED, **kw)
+        return SimDriver(None, specs_ or specs, world=world, real_time_factor=SPEED, **kw)
 
     names = [s.joint for s in specs]
     rig = Rig(
@@ -161,7 +154,7 @@ def rig(request: pytest.FixtureRequest) -> Iterator[Rig]:
         yield r
         world.close()
         return
-    handle = start_bus(KINDS[request.param][0], factory_zeros="random", seed=SEED, speed=SPEED)
+    handle = start_bus(KINDS[request.param][0], factory_zeros="random", seed=SEED, real_time_factor=SPEED)
     try:
         yield serial_rig(request.param, handle)
     finally:
@@ -276,7 +269,7 @@ def test_missing_id_is_named_and_torque_stays_off(serial_kind: str) -> None:
     arm, _ = KINDS[serial_kind]
     joints, _, _ = arm_config(arm)
     present = [j["name"] for j in joints if j["name"] != "wrist_roll"]
-    with start_bus(arm, servos=present, speed=SPEED) as handle:
+    with start_bus(arm, servos=present, real_time_factor=SPEED) as handle:
         rig = serial_rig(serial_kind, handle, calibrated=False)
         with pytest.raises(HandshakeError) as e:
             rig.make().open()
@@ -306,7 +299,7 @@ def test_duplicate_id_is_named(serial_kind: str) -> None:
     arm, _ = KINDS[serial_kind]
     # a brand-new servo (id 1) in place of the elbow: two servos answer to id 1, id 3 is missing
     baud = 57_600 if serial_kind == "dynamixel" else None  # a new Dynamixel listens at 57600
-    with start_bus(arm, factory_new=["elbow_flex"], baud=baud, speed=SPEED) as handle:
+    with start_bus(arm, factory_new=["elbow_flex"], baud=baud, real_time_factor=SPEED) as handle:
         rig = serial_rig(serial_kind, handle, calibrated=False)
         bus = rig.make(baud=baud or 1_000_000)
         with pytest.raises(HandshakeError) as e:
@@ -322,7 +315,7 @@ def test_a_late_ping_reply_is_not_taken_for_a_duplicate_id(serial_kind: str) -> 
     pings that id alone: two replies, one servo. Seen as "2 servos answer to this id" failing `armctl
     move` on a bus with 2 % late replies; a duplicate id is named only when a second look shows it too
     (test_duplicate_id_is_named: a real one still is)."""
-    with start_bus(KINDS[serial_kind][0], speed=SPEED) as handle:
+    with start_bus(KINDS[serial_kind][0], real_time_factor=SPEED) as handle:
         rig = serial_rig(serial_kind, handle)
         failed = []
         for ms in [34 + 4 * k for k in range(10)]:
@@ -349,7 +342,7 @@ def test_a_late_ping_reply_is_not_taken_for_a_duplicate_id(serial_kind: str) -> 
     ],
 )
 def test_bad_replies_are_retried_and_never_handed_on(serial_kind: str, fault: str) -> None:
-    with start_bus(KINDS[serial_kind][0], factory_zeros="random", seed=SEED, speed=SPEED) as handle:
+    with start_bus(KINDS[serial_kind][0], factory_zeros="random", seed=SEED, real_time_factor=SPEED) as handle:
         rig = serial_rig(serial_kind, handle)
         with rig.make(max_velocity=[0.5] * 6) as bus:
             bus.torque(True)
@@ -367,7 +360,7 @@ def test_bad_replies_are_retried_and_never_handed_on(serial_kind: str, fault: st
 
 def test_dynamixel_refuses_late_replies_by_their_realtime_tick() -> None:
     """Many late replies, some while the fresh one is late too: the tick tells old from new."""
-    with start_bus("koch", factory_zeros="random", seed=SEED, speed=SPEED) as handle:
+    with start_bus("koch", factory_zeros="random", seed=SEED, real_time_factor=SPEED) as handle:
         rig = serial_rig("dynamixel", handle)
         with rig.make(max_velocity=[0.5] * 6) as bus:
             bus.torque(True)
@@ -389,7 +382,7 @@ def test_dynamixel_never_hands_on_a_late_reply_when_the_fresh_ones_are_lost() ->
     the last reply used, yet made before the request it arrives in was sent. Seen as a misread in a long
     move through 1 % bad replies (test_faults_bus); the Realtime Tick, held against the servo's own
     clock, tells it apart."""
-    with start_bus("koch", factory_zeros="random", seed=SEED, speed=SPEED) as handle:
+    with start_bus("koch", factory_zeros="random", seed=SEED, real_time_factor=SPEED) as handle:
         rig = serial_rig("dynamixel", handle)
         with rig.make(max_velocity=[0.5] * 6, retry=RetryPolicy(attempts=1, budget=0.05)) as bus:
             bus.torque(True)
@@ -420,7 +413,7 @@ def test_feetech_never_hands_on_a_late_reply_when_the_fresh_one_is_late_too() ->
     """A reply 60 ms late, then a fresh one delayed 6 ms (issue 12, section 5): a Feetech reply has no
     time stamp, so while a servo may still answer late the driver asks for a different length each read,
     and refuses a reply whose position lies behind the last one used against that one's velocity."""
-    with start_bus("so101", factory_zeros="random", seed=SEED, speed=SPEED) as handle:
+    with start_bus("so101", factory_zeros="random", seed=SEED, real_time_factor=SPEED) as handle:
         rig = serial_rig("feetech", handle)
         with rig.make(max_velocity=[0.5] * 6) as bus:
             bus.torque(True)
@@ -447,7 +440,7 @@ def test_feetech_never_hands_on_a_late_reply_when_the_fresh_one_is_late_too() ->
 
 
 def test_a_silent_servo_is_named_with_register_and_attempts(serial_kind: str) -> None:
-    with start_bus(KINDS[serial_kind][0], speed=SPEED) as handle:
+    with start_bus(KINDS[serial_kind][0], real_time_factor=SPEED) as handle:
         rig = serial_rig(serial_kind, handle)
         with rig.make() as bus:
             handle.inject("silent:id=4")
@@ -459,7 +452,7 @@ def test_a_silent_servo_is_named_with_register_and_attempts(serial_kind: str) ->
 
 
 def test_vanished_port_raises_port_error(serial_kind: str) -> None:
-    handle = start_bus(KINDS[serial_kind][0], speed=SPEED)
+    handle = start_bus(KINDS[serial_kind][0], real_time_factor=SPEED)
     rig = serial_rig(serial_kind, handle)
     bus = rig.make()
     bus.open()
@@ -472,7 +465,7 @@ def test_vanished_port_raises_port_error(serial_kind: str) -> None:
 
 
 def test_feetech_global_byte_order_does_not_leak_between_buses() -> None:
-    with start_bus("so101", factory_zeros="random", seed=SEED, speed=SPEED) as handle:
+    with start_bus("so101", factory_zeros="random", seed=SEED, real_time_factor=SPEED) as handle:
         rig = serial_rig("feetech", handle)
         with rig.make() as bus:
             scservo_sdk.PacketHandler(1)  # another (SCS) bus in the process flips the SDK's global byte order
@@ -487,7 +480,7 @@ def test_feetech_global_byte_order_does_not_leak_between_buses() -> None:
 # ---------------------------------------------------------------- calibration through the wire
 def test_lerobot_calibration_reads_the_physics_angle(serial_kind: str, tmp_path: Path) -> None:
     """Homing offsets written as LeRobot does (present reads 2047 at the calibration pose)."""
-    with start_bus(KINDS[serial_kind][0], factory_zeros="random", seed=SEED, speed=SPEED) as handle:
+    with start_bus(KINDS[serial_kind][0], factory_zeros="random", seed=SEED, real_time_factor=SPEED) as handle:
         rig = serial_rig(serial_kind, handle)
         entries = {}
         with rig.make() as bus:
@@ -551,7 +544,7 @@ def test_permission_denied_says_dialout(monkeypatch: pytest.MonkeyPatch) -> None
 
 
 def test_port_is_held_exclusively(serial_kind: str) -> None:
-    with start_bus(KINDS[serial_kind][0], speed=SPEED) as handle:
+    with start_bus(KINDS[serial_kind][0], real_time_factor=SPEED) as handle:
         rig = serial_rig(serial_kind, handle)
         with rig.make():
             with pytest.raises(PortError, match="is busy"):
@@ -571,7 +564,7 @@ def test_latency_timer_warning(tmp_path: Path) -> None:
 
 
 def test_latency_warning_is_exposed_after_open(serial_kind: str, tmp_path: Path) -> None:
-    with start_bus(KINDS[serial_kind][0], speed=SPEED) as handle:
+    with start_bus(KINDS[serial_kind][0], real_time_factor=SPEED) as handle:
         tty = Path(handle.port).name
         (tmp_path / tty).mkdir()
         (tmp_path / tty / "latency_timer").write_text("16\n")
@@ -750,7 +743,7 @@ def _settled_counters(handle: Any) -> dict[str, Any]:
 
 def test_packet_sizes_are_the_bytes_a_control_tick_puts_on_the_wire(serial_kind: str) -> None:
     arm, _ = KINDS[serial_kind]
-    with start_bus(arm, speed=SPEED) as handle:
+    with start_bus(arm, real_time_factor=SPEED) as handle:
         with serial_rig(serial_kind, handle).make() as bus:
             sizes = bus.packet_sizes()
             start, length = bus.state_block
@@ -835,7 +828,7 @@ def test_scs0009_is_read_one_by_one_and_moves_to_the_angle_asked(tmp_path: Path)
 
     config = load_arm(tmp_path / "arm.toml")
     specs = config.servo_specs()
-    with start_bus(str(tmp_path / "arm.toml"), speed=SPEED) as handle:
+    with start_bus(str(tmp_path / "arm.toml"), real_time_factor=SPEED) as handle:
         # the emulator refuses sync read for SCS servos: nothing comes back
         with serial.Serial(handle.port, 1_000_000, timeout=0.05) as raw:
             raw.write(protocol_feetech.packet(0xFE, 0x82, bytes([56, 2, 1, 2])))

@@ -27,7 +27,7 @@ from armctl.controller.config import load_arm
 from armctl.controller.userconfig import write_user_config
 from armctl.controller.loop import run as run_loop
 from armctl.drivers.base import ExitPolicy, JointState, RetryPolicy, Sample, ServoBus
-from armctl.drivers.errors import CommError, ServoFault
+from armctl.models.errors import CommError, ServoFault
 from armctl.sim.launch import BusHandle, start_bus
 
 ARMS = ["so101", "koch"]

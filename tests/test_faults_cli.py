@@ -193,7 +193,7 @@ def test_overload_from_an_impossible_load_then_reboot_brings_torque_back_without
     pan = config.joint("shoulder_pan")  # a load beyond stall drives it into its end stop, alone
     i = config.joint_names.index("shoulder_pan")
     common = ("--arm", arm)
-    with start_bus(arm, speed=4.0) as bus:  # the overload protection trips after 2 s of simulated time
+    with start_bus(arm, real_time_factor=4.0) as bus:  # the overload protection trips after 2 s of simulated time
         assert run_armctl("torque", "on", *common, "--port", bus.port, config=none).returncode == 0
         bus.set_load("shoulder_pan", 2.0 * STALL[pan.servo])
         bus.wait_until(lambda t: "overload" in t["errors"][i], timeout=10.0)

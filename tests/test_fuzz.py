@@ -28,7 +28,7 @@ from hypothesis import strategies as st
 from armctl.drivers.base import ServoSpec
 from armctl.drivers.calibration import JointCalibration
 from armctl.drivers.dynamixel import DynamixelBus
-from armctl.drivers.errors import CommError
+from armctl.models.errors import CommError
 from armctl.drivers.feetech import FeetechBus
 from armctl.drivers.packets import DynamixelPackets
 from armctl.sim import protocol_dxl, protocol_feetech

@@ -269,7 +269,7 @@ def test_bad_grip_input_is_refused_before_anything_moves(buses, arm: str, args: 
 ])
 def test_a_bad_gripper_table_names_file_and_key(change: str, says: str, tmp_path: Path) -> None:
     """A wrong ``[gripper]`` in arm.toml: a ConfigError naming the file, the table and the key."""
-    from armctl.drivers.errors import ConfigError
+    from armctl.models.errors import ConfigError
 
     src = arm_dir("so101")
     key = change.split(" = ")[0]

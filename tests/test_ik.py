@@ -18,7 +18,7 @@ from armctl.controller.ik import IKResult, Solver, StopReason, Task, solve, solv
 from armctl.controller.kinematics import Chain
 from armctl.controller.lsq import normal_solver
 from armctl.controller.residuals import log_rotation
-from armctl.drivers.errors import ModelError
+from armctl.models.errors import ModelError
 from tests.conftest import shipped
 
 TEST_MODELS = Path(__file__).parent / "models"

@@ -33,7 +33,7 @@ from armctl.controller.config import load_arm
 from armctl.controller.userconfig import Settings, write_user_config
 from armctl.controller.loop import run as run_loop
 from armctl.drivers.base import ExitPolicy, RetryPolicy
-from armctl.drivers.errors import ArmError, LimitError
+from armctl.models.errors import ArmError, LimitError
 from armctl.sim.launch import BusHandle, start_bus
 
 TICK = 2 * math.pi / 4096

@@ -15,7 +15,7 @@ from armctl import models
 from armctl.controller.chain_kernel import rotvec_terms
 from armctl.controller.chain_model import JointKind
 from armctl.controller.kinematics import Chain
-from armctl.drivers.errors import ModelError
+from armctl.models.errors import ModelError
 from tests.conftest import MENAGERIE_ARMS
 
 TEST_MODELS = Path(__file__).parent / "models"

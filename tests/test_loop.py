@@ -24,7 +24,7 @@ from armctl.controller.loop_types import Cycle, MoveReport, TrackingError
 from armctl.controller.trajectory import JointLimits, JointTrajectory, plan_joint_move
 from armctl.drivers.base import JointState, RetryPolicy, ServoBus, ServoSpec, ServoStatus
 from armctl.drivers.calibration import JointCalibration
-from armctl.drivers.errors import ArmError, CommError, ServoFault
+from armctl.models.errors import ArmError, CommError, ServoFault
 
 NAMES = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll")
 LOWER = np.array([-1.9, -1.7, -1.69, -1.65, -2.7])
@@ -520,7 +520,7 @@ def sim_bus(so101):
     from armctl.drivers.sim import SimDriver
 
     config, specs, *_ = so101
-    return SimDriver(config.mjcf, specs, speed=SIM_SPEED, keyframe="home")
+    return SimDriver(config.mjcf, specs, real_time_factor=SIM_SPEED, keyframe="home")
 
 
 def sim_run(bus, traj, **kw) -> MoveReport:

@@ -103,7 +103,7 @@ def test_the_shortfall_names_a_joint_whose_goal_is_clipped_on_its_limit():
     goal = np.array([0.2709, 0.0279, 0.354, -1.8, 0.0, 0.0])
     k = arm.joint_names.index("wrist_flex")
     assert goal[k] == arm.lower[k] and arm.sag_offset(goal)[k] < 0  # the feed-forward wants beyond the limit
-    with arm.open_bus(None, speed=4.0) as bus:
+    with arm.open_bus(None, real_time_factor=4.0) as bus:
         bus.torque(True)
         traj = plan_joint_move(bus.read_positions(), goal, arm.limits)
         report = arm.execute(bus, traj)

@@ -20,7 +20,7 @@ import pytest
 
 from armctl.drivers import tables as drv
 from armctl.drivers.calibration import for_servo
-from armctl.drivers.errors import LimitError
+from armctl.models.errors import LimitError
 from armctl.sim import firmware
 from armctl.sim import tables as sim
 

@@ -18,7 +18,7 @@ import pytest
 from benchmarks.armctl_cli import TipFK, run_armctl
 from armctl.controller import connect
 from armctl.controller.arm import UnreachableError
-from armctl.drivers.errors import LimitError
+from armctl.models.errors import LimitError
 from armctl.sim.launch import start_bus
 
 TARGETS = {"so101": (0.22, 0.05, 0.12), "koch": (0.13, 0.03, 0.07)}

@@ -25,7 +25,7 @@ from benchmarks.armctl_cli import armctl_command, armctl_env, run_armctl
 from clihelp import Hand
 from armctl.sim.launch import start_bus
 
-OPTIONS = ("--arm", "--speed", "--factory-zeros", "--seed", "--link", "--wire-timing", "--usb-latency-ms", "--goal-log",
+OPTIONS = ("--arm", "--real-time-factor", "--factory-zeros", "--seed", "--link", "--wire-timing", "--usb-latency-ms", "--goal-log",
            "--control", "--fault", "--hand", "--baud", "--servos", "--factory-new", "--keyframe", "--exit-on-stdin-eof")
 
 
@@ -140,7 +140,7 @@ BAD = [
     (["--bogus"], "unrecognized arguments: --bogus"),
     (["--arm", "nope"], "unknown arm 'nope'"),
     (["--factory-zeros", "maybe"], "invalid choice: 'maybe'"),
-    (["--speed", "0"], "--speed: must be a number > 0"),
+    (["--real-time-factor", "0"], "--real-time-factor: must be a number > 0"),
     (["--seed", "-1"], "--seed: must be a whole number >= 0"),
     (["--usb-latency-ms", "300"], "--usb-latency-ms: must be a number of ms from 0 to 255"),
     (["--baud", "12345"], "cannot run at 12345 bit/s; valid:"),

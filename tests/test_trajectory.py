@@ -21,7 +21,7 @@ from armctl.controller.trajectory import (
     min_jerk,
     plan_joint_move,
 )
-from armctl.drivers.errors import LimitError
+from armctl.models.errors import LimitError
 
 
 def limits_n(n: int, *, v: float = 2.0, a: float = 8.0, lo: float = -2.0, hi: float = 2.0) -> JointLimits:
@@ -509,7 +509,7 @@ def _descends(model, body: int, root: int) -> bool:
 
 def test_unknown_joint_names_the_known_ones():
     from armctl.controller.checks import check_goal
-    from armctl.drivers.errors import ModelError
+    from armctl.models.errors import ModelError
 
     with pytest.raises(ModelError, match=r"joint 'elbow' is not in the model; its joints are: hinge"):
         check_goal(pendulum(), [0.0], ["elbow"], [1.0])

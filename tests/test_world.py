@@ -332,7 +332,7 @@ def test_snapshots_stay_consistent_across_threads_while_running():
 
     t = threading.Thread(target=reader)
     t.start()
-    w.start(speed=2.0)
+    w.start(real_time_factor=2.0)
     try:
         for k in range(10):
             w.command(1, goal=-0.4 + 0.05 * k)  # writes from this thread while stepping

@@ -1,5 +1,9 @@
 """The one error tree of armctl.
 
+It lives at the bottom of the import graph (controller, drivers and sim may all import models/,
+and this module imports nothing of the project), so the pure math of the kinematics raises the
+same errors as the drivers without depending on them.
+
 Exceptions are for misuse and faults; an IK target that cannot be reached is a
 result, not an exception. Every class here derives from ``ArmError`` so a
 caller can catch all of armctl's failures in one place; the CLI maps them to
