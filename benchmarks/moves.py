@@ -261,7 +261,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--no-plain", action="store_true", help="skip the plain bus (only the variants below)")
     ap.add_argument("--wire-timing", action="store_true", help="also a cell on a bus started with --wire-timing")
     ap.add_argument("--fault", action="append", default=[], metavar="SPEC",
-                    help="also a cell on a bus started with --fault SPEC (repeatable; one cell each)")
+                    help="also a cell on a bus started with --fault SPEC (repeatable; one cell each; SPEC+SPEC: several faults on one bus)")
     ap.add_argument("--json", metavar="FILE", help="write the machine, every move and the summaries here")
     ap.add_argument("--markdown", action="store_true", help="print the table as Markdown only (for the README)")
     ap.add_argument("--quiet", action="store_true", help="no line per move on stderr")
@@ -275,7 +275,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     variants = [] if args.no_plain else [Variant("plain")]
     if args.wire_timing:
         variants.append(Variant("wire-timing", wire_timing=True))
-    variants += [Variant(f"fault {spec}", faults=(spec,)) for spec in args.fault]
+    variants += [Variant(f"fault {spec}", faults=tuple(spec.split("+"))) for spec in args.fault]
     if not variants:
         ap.error("nothing to run: --no-plain without --wire-timing or --fault")
 

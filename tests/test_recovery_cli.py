@@ -263,11 +263,7 @@ def test_stop_with_nothing_running_says_so(none: Path) -> None:
 MIXED = ("corrupt:p=0.03:seed=5", "truncate:p=0.03:seed=6", "late:p=0.02:seed=7", "drop:p=0.02:seed=8")
 
 
-MIXED_OPEN = pytest.mark.xfail(strict=False, reason="open (issue 10 section 5): 10 % of mixed corrupt/truncated/late "
-                                "replies still ends a move now and then (3 of 12 runs); 10 % drops complete")
-
-
-@pytest.mark.parametrize("faults", [("drop:p=0.1:seed=3",), pytest.param(MIXED, marks=MIXED_OPEN)],
+@pytest.mark.parametrize("faults", [("drop:p=0.1:seed=3",), MIXED],
                          ids=["drop10", "mixed10"])
 @pytest.mark.parametrize("arm", ARMS)
 def test_a_move_completes_through_ten_percent_bad_replies(arm: str, faults: tuple[str, ...], none: Path) -> None:

@@ -268,7 +268,7 @@ def _settled(bus: BusHandle, timeout: float) -> np.ndarray:
 @pytest.mark.parametrize("ui_on_bus", ["so101"], indirect=True)
 def test_ui_page_shows_the_arm_and_moves_it_to_a_typed_target(ui_on_bus: tuple[BusHandle, UI]) -> None:
     """`armctl sim-bus --arm so101`, then `armctl ui --arm so101 --port P` (and the same for koch): the page renders the arm
-    where the physics has it; a target typed into its position fields turns the ghost ready; Move
+    where the physics has it; a target out of reach is refused with move's reason and Move sends nothing; a target typed into its position fields turns the ghost ready; Move
     takes the arm's tip there (physics truth within move's 1 mm tolerance); Stop halts the next move
     short of its goal and the arm holds; Home takes it to the home keyframe."""
     bus, ui = ui_on_bus
@@ -281,6 +281,20 @@ def test_ui_page_shows_the_arm_and_moves_it_to_a_typed_target(ui_on_bus: tuple[B
         q_shown = bus.q()
         _keep(f"ui-open-{arm}.png", shot)
         _check_arm_drawn(_png(shot), arm, q_shown, _scene_right(b), "the page as it opens")
+
+        # a target out of reach: the ghost turns red with move's reason, and Move sends nothing (no goal
+        # packet on the wire, torque still off)
+        mark = len(bus.goals())
+        _set_target(b, np.array([0.9, 0.0, 0.2]))
+        reason = f"refused: target (0.9000, 0.0000, 0.2000) m is out of reach for {arm}"
+        b.wait_for(f"{PAGE_TEXT}.includes({reason!r})", timeout=30)
+        if os.environ.get("ARMCTL_UI_SHOTS"):
+            _keep("ui-refused.png", _steady_screenshot(b))
+        _press(b, "Move")
+        b.wait_for(f"{PAGE_TEXT}.includes('move refused')", timeout=30)
+        time.sleep(0.5)
+        assert bus.goals(mark) == [], "goal packets went out for a refused target"
+        assert not any(bus.truth()["torque_enabled"]), "a refused target switched torque on"
 
         target = np.array([0.20, 0.05, 0.15])
         _set_target(b, target)
@@ -338,26 +352,6 @@ def test_ui_page_shows_the_arm_and_moves_it_to_a_typed_target(ui_on_bus: tuple[B
         b.wait_for(f"{PAGE_TEXT}.includes('home done')", timeout=60)
         err = float(np.linalg.norm(tip(_settled(bus, 10.0)) - home))
         assert err < 1e-3, f"Home left the tip {err * 1000:.2f} mm from the home keyframe's (physics)"
-
-
-@needs_viser
-@needs_chromium
-def test_ui_page_refuses_an_unreachable_target_with_the_reason(ui_on_bus: tuple[BusHandle, UI]) -> None:
-    """`armctl ui --arm so101 --port P`: a target out of reach turns the ghost red with move's reason,
-    and Move sends nothing (no goal packet on the wire, torque still off)."""
-    bus, ui = ui_on_bus
-    with Browser.start(WIDTH, HEIGHT) as b:
-        _open_page(b, ui.url)
-        mark = len(bus.goals())
-        _set_target(b, np.array([0.9, 0.0, 0.2]))
-        reason = "refused: target (0.9000, 0.0000, 0.2000) m is out of reach for so101"
-        b.wait_for(f"{PAGE_TEXT}.includes({reason!r})", timeout=30)
-        _keep("ui-refused.png", _steady_screenshot(b))
-        _press(b, "Move")
-        b.wait_for(f"{PAGE_TEXT}.includes('move refused')", timeout=30)
-        time.sleep(0.5)
-        assert bus.goals(mark) == [], "goal packets went out for a refused target"
-        assert not any(bus.truth()["torque_enabled"]), "a refused target switched torque on"
 
 
 # ------------------------------------------------------------------ no browser needed
