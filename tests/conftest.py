@@ -59,7 +59,22 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     parser.addoption("--arm", default="so101", help="arm model for hardware tests")
 
 
+# Tests whose verdict rests on time (deadlines in ms, smooth stops, signals mid-move, latencies, the
+# loop's grid, bus time-outs under injected faults): marked ``serial``. README's test command runs the
+# rest on two workers (pytest-xdist) and these afterwards, one at a time, so no other test's processes
+# compete with theirs for the two cores.
+SERIAL_MODULES = frozenset({
+    "test_bus_benchmark_smoke", "test_bus_wire", "test_drivers", "test_faults_bus", "test_faults_cli",
+    "test_faults_confirm", "test_follow", "test_invariants", "test_jog", "test_loop", "test_program_arms",
+    "test_recovery_cli", "test_session", "test_sim_bus_cli", "test_teleop", "test_ui", "test_usb_latency",
+    "test_watchdog",
+})
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    for item in items:
+        if item.module is not None and item.module.__name__.rsplit(".", 1)[-1] in SERIAL_MODULES:
+            item.add_marker(pytest.mark.serial)
     if config.getoption("--port") and "hardware" in (config.getoption("-m") or ""):
         return
     skip = pytest.mark.skip(reason="hardware test: run with -m hardware --port PORT --arm ARM")
