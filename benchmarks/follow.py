@@ -70,11 +70,13 @@ def _still(bus: BusHandle, timeout: float = 10.0) -> None:
     raise TimeoutError("the arm did not come to rest")
 
 
-def _stats(values: list[float]) -> dict[str, float]:
+def stats(values: Any) -> dict[str, float]:
+    """Median, p95, max and mean of ``values`` and their count (NaN where there are none)."""
     a = np.asarray(values, dtype=float)
     if not a.size:
-        return {"median": math.nan, "p95": math.nan, "max": math.nan, "n": 0}
-    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(np.max(a)), "n": int(a.size)}
+        return {"median": math.nan, "p95": math.nan, "max": math.nan, "mean": math.nan, "n": 0}
+    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(np.max(a)),
+            "mean": float(np.mean(a)), "n": int(a.size)}
 
 
 def latency(bus: BusHandle, send: Any, centre: np.ndarray, n: int, out: list[float]) -> None:
@@ -193,7 +195,7 @@ def run_in_process(arm: str, args: argparse.Namespace) -> dict[str, Any]:
             result = session.stream(circle())
     to_target, to_path = tracking_errors(samples, t_start, centre, radius=radius, turn=turn)
     return {"arm": arm, "exit_code": 0, "error": None, "overruns": result.overruns, "cycles": result.cycles,
-            "latency_ms": _stats([]), "tracking_to_target_mm": _stats(to_target), "tracking_to_circle_mm": _stats(to_path)}
+            "latency_ms": stats([]), "tracking_to_target_mm": stats(to_target), "tracking_to_circle_mm": stats(to_path)}
 
 
 def run_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
@@ -235,8 +237,8 @@ def run_arm(arm: str, args: argparse.Namespace) -> dict[str, Any]:
                 proc.kill()
     to_target, to_path = tracking_errors(samples, t0, centre, radius=args.radius, turn=args.turn)
     return {"arm": arm, "exit_code": proc.returncode, "error": error, "overruns": report.get("overruns"),
-            "cycles": report.get("cycles"), "latency_ms": _stats(lat), "tracking_to_target_mm": _stats(to_target),
-            "tracking_to_circle_mm": _stats(to_path)}
+            "cycles": report.get("cycles"), "latency_ms": stats(lat), "tracking_to_target_mm": stats(to_target),
+            "tracking_to_circle_mm": stats(to_path)}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -53,6 +53,7 @@ import numpy as np  # noqa: E402
 
 from benchmarks.armctl_cli import TipFK, popen_armctl, run_armctl  # noqa: E402
 from benchmarks.bus import machine_info  # noqa: E402
+from benchmarks.follow import stats  # noqa: E402
 from armctl.controller.arm import Arm  # noqa: E402
 from armctl.controller.target import Target  # noqa: E402
 from armctl.sim.launch import BusHandle, start_bus  # noqa: E402
@@ -80,14 +81,6 @@ def circle_poses(arm_name: str, *, radius: float, period: float, hand_hz: float)
         seed = result.q
         poses.append(arm.bus_q(result.q, home))
     return np.array(poses)
-
-
-def _stats(values: Any) -> dict[str, float]:
-    a = np.asarray(values, dtype=float)
-    if not a.size:
-        return {"median": math.nan, "p95": math.nan, "max": math.nan, "mean": math.nan, "n": 0}
-    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)), "max": float(np.max(a)),
-            "mean": float(np.mean(a)), "n": int(a.size)}
 
 
 class Poller:
@@ -228,10 +221,10 @@ def run_pair(pair: str, args: argparse.Namespace, log: Any) -> dict[str, Any]:
     t_s, p_s = poller.between(1, t_still, min(t_still + WINDOW, t_exit - STOPPING))
     result.update(
         exit_code=proc.returncode, error=error, mirrored=report.get("mirrored", result["mirrored"]),
-        tip_distance_mm=_stats(distances(t_l, p_l, t_f, p_f)),
+        tip_distance_mm=stats(distances(t_l, p_l, t_f, p_f)),
         lag=lag_fit(t_l, p_l, t_f, p_f),
-        held_still_mm=_stats(distances(t_l, p_l, t_s, p_s)),
-        leader_to_circle_mm=_stats(to_circle(poller.between(0, start, stop)[1], args.radius)),
+        held_still_mm=stats(distances(t_l, p_l, t_s, p_s)),
+        leader_to_circle_mm=stats(to_circle(poller.between(0, start, stop)[1], args.radius)),
         polls_per_s=len(t_f) / (stop - start) if math.isfinite(stop) and stop > start else math.nan,
         teleop={k: report.get(k) for k in ("readings", "followed", "held", "lag_median", "overruns", "retries",
                                            "duration", "tip_distance")})
