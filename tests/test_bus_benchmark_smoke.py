@@ -72,8 +72,11 @@ def test_loop_at_100_hz_over_the_virtual_bus(vendor: str, tmp_path) -> None:
     assert saved["machine"]["cores"] >= 1
 
 
-def test_breakdown_parts_add_up() -> None:
-    r = bench.run_vendor("feetech", seconds=0.2, rates=(), breakdown=True)
+@pytest.mark.parametrize("vendor", ["dynamixel", "feetech"])
+def test_breakdown_parts_add_up(vendor: str) -> None:
+    """Every cell of the breakdown runs (the in-memory port's replayed replies pass the driver's checks,
+    the Dynamixel stale-reply check included) and the parts add up."""
+    r = bench.run_vendor(vendor, seconds=0.2, rates=(), breakdown=True)
     kinds = {(c.mode, c.link, c.wire_timing) for c in r.cells}
     assert kinds == {
         ("loop", "sim.bus", True), ("driver", "sim.bus", True), ("raw", "sim.bus", True),
