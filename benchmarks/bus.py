@@ -395,30 +395,38 @@ def _answers(log: Sequence[tuple[str, bytes]]) -> dict[bytes, bytes]:
     return {k: v for k, v in out.items() if v}
 
 
-def stamp_dynamixel_ticks(reply: bytes) -> bytes:
-    """A recorded Dynamixel state reply (Protocol 2.0 status packets whose parameters start at Realtime
-    Tick) with every servo's tick set to the host's clock now [ms, mod 32768] and each CRC made anew.
+class DynamixelTickStamp:
+    """Brings a recorded Dynamixel state reply (Protocol 2.0 status packets whose parameters start at
+    Realtime Tick) up to date: every servo's tick moves on by the host time since the recording [ms, mod
+    32768], as the servo's clock would have, and each CRC is made anew.
 
-    The Dynamixel driver refuses state made before it was asked for (a late reply to an earlier
-    request): a recording played back unchanged reads as stale, and the drive would stop on it."""
-    from armctl.sim.protocol_dxl import crc16
+    The Dynamixel driver refuses state made before it was asked for, or older than the last it used (a
+    late reply to an earlier request): a recording played back unchanged reads as stale, and the drive
+    would stop on it."""
 
-    tick = int(time.monotonic() * 1000.0) % 32768
-    out = bytearray(reply)
-    at = 0
-    while at + 11 <= len(out) and out[at:at + 4] == b"\xff\xff\xfd\x00":
-        end = at + 7 + out[at + 5] + 256 * out[at + 6]  # the length counts instruction .. CRC
-        out[at + 9:at + 11] = tick.to_bytes(2, "little")  # after id, length, 0x55 and the error byte
-        out[end - 2:end] = crc16(out[at:end - 2]).to_bytes(2, "little")
-        at = end
-    return bytes(out)
+    def __init__(self) -> None:
+        self.recorded_at = time.monotonic()
+
+    def __call__(self, reply: bytes) -> bytes:
+        from armctl.sim.protocol_dxl import crc16
+
+        elapsed = int((time.monotonic() - self.recorded_at) * 1000.0)
+        out = bytearray(reply)
+        at = 0
+        while at + 11 <= len(out) and out[at:at + 4] == b"\xff\xff\xfd\x00":
+            end = at + 7 + out[at + 5] + 256 * out[at + 6]  # the length counts instruction .. CRC
+            tick = (int.from_bytes(out[at + 9:at + 11], "little") + elapsed) % 32768  # after id, length, 0x55, error
+            out[at + 9:at + 11] = tick.to_bytes(2, "little")
+            out[end - 2:end] = crc16(out[at:end - 2]).to_bytes(2, "little")
+            at = end
+        return bytes(out)
 
 
 class MemoryPort:
     """A stand-in for the driver's ``serial.Serial``: each known request is answered at once with the reply
     recorded for it on the real bus; anything else (goal writes) gets no answer. No I/O at all.
     ``refresh`` maps a request to a function that brings its recorded reply up to date as it is sent
-    (``stamp_dynamixel_ticks`` for the Dynamixel state read)."""
+    (``DynamixelTickStamp`` for the Dynamixel state read)."""
 
     def __init__(self, answers: dict[bytes, bytes],
                  refresh: dict[bytes, Callable[[bytes], bytes]] | None = None) -> None:
@@ -590,7 +598,7 @@ def run_vendor(vendor: Vendor, *, seconds: float = 3.0, rates: Sequence[float] =
             state_read = packets[-1] if packets[-1] in answers else next(
                 k for k in reversed(list(answers)) if len(k) == len(packets[-1]) and k[:5] == packets[-1][:5])
             reply = answers[state_read]
-            refresh = {state_read: stamp_dynamixel_ticks} if vendor == "dynamixel" else None
+            refresh = {state_read: DynamixelTickStamp()} if vendor == "dynamixel" else None
             with memory_port(bus, answers, refresh):
                 log(f"{vendor}: driver only and loop, flat out, on an in-memory port")
                 r.cells.append(driver_cell(bus, seconds, r.wire_hz, "memory", None, None))
