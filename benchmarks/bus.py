@@ -588,6 +588,10 @@ def run_vendor(vendor: Vendor, *, seconds: float = 3.0, rates: Sequence[float] =
             bus.torque(True)
             log(f"{vendor}: loop flat out, wire timing off")
             r.cells.append(loop_cell(bus, limits, None, seconds, r.wire_hz, "sim.bus", False, pid))
+            # A servo that missed a reply in the cell above is suspect for a while, and the Feetech driver's
+            # state reads then vary their length (drivers/feetech.py): record once that has passed, so the
+            # recorded read is the one the memory cells will send.
+            time.sleep(max(0.0, max(bus._suspects.values(), default=0.0) - time.monotonic()))  # noqa: SLF001
             with _recording(bus) as rec:  # the exchanges a loop cell makes, to answer them from memory
                 bus.status()
                 bus.held_goals()  # controller.loop reads them before its first goal
