@@ -225,7 +225,8 @@ def configure_ram(bus: SerialServoBus, ids: Sequence[int]) -> None:
         if bus.max_velocity is not None:
             reg = Reg.PROFILE_VELOCITY if m.has(Reg.PROFILE_VELOCITY) else Reg.GOAL_SPEED
             bus.write_register(s.id, reg, raw_limit(m.reg(reg), bus.max_velocity[i] / m.profile_velocity_unit))
-        if bus.max_acceleration is not None:
+        if bus.max_acceleration is not None and (m.has(Reg.PROFILE_ACCELERATION) or m.has(Reg.ACCELERATION)):
+            # (an SCS servo has no acceleration register: it starts at its Goal Speed)
             reg = Reg.PROFILE_ACCELERATION if m.has(Reg.PROFILE_ACCELERATION) else Reg.ACCELERATION
             raw = bus.max_acceleration[i] / m.profile_acceleration_unit
             bus.write_register(s.id, reg, raw_limit(m.reg(reg), raw))

@@ -333,10 +333,12 @@ def _sts_series() -> Mapping[Reg, Register]:
 
 
 def _scs_series() -> Mapping[Reg, Register]:
-    """Feetech SCS memory table: the STS one without Homing Offset, Operating Mode and Torque Limit, and
-    Lock at 48 (big-endian on the wire; the packets layer orders the bytes)."""
+    """Feetech SCS memory table: the STS one without Homing Offset, Operating Mode, Torque Limit and
+    Acceleration, and Lock at 48 (big-endian on the wire; the packets layer orders the bytes). Feetech's
+    SCSCL.h lists Torque Enable 40, Goal Position 42, Goal Time 44, Goal Speed 46, Lock 48 and nothing at
+    41 (its WritePosEx takes an acceleration and sends none)."""
     sts = dict(_sts_series())
-    for reg in (Reg.HOMING_OFFSET, Reg.OPERATING_MODE, Reg.TORQUE_LIMIT):
+    for reg in (Reg.HOMING_OFFSET, Reg.OPERATING_MODE, Reg.TORQUE_LIMIT, Reg.ACCELERATION):
         del sts[reg]
     sts[Reg.LOCK] = _r(48, 1)
     return MappingProxyType(sts)
@@ -423,9 +425,35 @@ def block(model: ServoModel, first: Reg, last: Reg) -> tuple[int, int]:
 
 
 def field_of(model: ServoModel, reg: Reg, start: int, data: bytes) -> int:
-    """Decode register ``reg`` out of a block read from ``start``."""
+    """Decode register ``reg`` out of a block read from ``start`` (as ``decode``, with the register's
+    place and encoding looked up once per model, register and start: this runs for every field of every
+    servo's reply on every control tick)."""
+    key = (model.key, id(reg), start)  # Enum's own hash is Python code; a member's id is fixed
+    f = _FIELDS.get(key)
+    if f is None:
+        f = _FIELDS[key] = _field(model, reg, start)
+    off, end, order, signed, sign_bit = f
+    if end > len(data):
+        raise ValueError(f"{reg.value} is not inside the block read from {start} ({len(data)} bytes)")
+    raw = int.from_bytes(data[off:end], order)
+    if sign_bit is None:
+        return raw - signed if signed and raw >= signed >> 1 else raw
+    magnitude = raw & ((1 << sign_bit) - 1)
+    return -magnitude if raw >> sign_bit & 1 else magnitude
+
+
+#: (model key, id of the Reg, block start) -> _field's answer
+_FIELDS: dict[tuple[str, int, int], tuple[int, int, str, int, int | None]] = {}
+
+
+def _field(model: ServoModel, reg: Reg, start: int) -> tuple[int, int, str, int, int | None]:
+    """Where ``reg`` lies in a block read from ``start`` and how it decodes: (offset, end, byte order,
+    2**bits for two's complement or 0, sign bit for sign-magnitude or None) -- ``from_raw``'s rules."""
     r = model.reg(reg)
     off = r.address - start
-    if off < 0 or off + r.size > len(data):
-        raise ValueError(f"{reg.value} is not inside the block read from {start} ({len(data)} bytes)")
-    return decode(model, r, data[off : off + r.size])
+    if off < 0:
+        raise ValueError(f"{reg.value} is not inside the block read from {start}")
+    bits = 8 * r.size
+    signed = 1 << bits if r.encoding is Encoding.TWOS_COMPLEMENT else 0
+    sign_bit = r.sign_bit if r.encoding is Encoding.SIGN_MAGNITUDE else None
+    return off, off + r.size, "big" if model.big_endian else "little", signed, sign_bit

@@ -5,6 +5,7 @@ from __future__ import annotations
 import pytest
 from hypothesis import given, strategies as st
 
+from armctl.drivers import tables as driver_tables
 from armctl.sim import motors
 from armctl.sim.tables import (
     TABLES,
@@ -205,3 +206,22 @@ def test_indirect_address_and_data_with_their_defaults_up_to_the_last_address(mo
         assert addr.valid == (64, last) and data.size == 1 and data.access is Access.RW
     assert t.size == last + 1 and t.at(last).reg is Reg[f"INDIRECT_DATA_{pairs}"]
     assert len([r for r in t.registers if r.name.startswith("INDIRECT_DATA_")]) == pairs
+
+
+@given(st.sampled_from(sorted(driver_tables.ALL_MODELS)), st.data())
+def test_the_drivers_block_decoder_reads_every_register_as_the_emulator_wrote_it(key, data):
+    """drivers.tables.field_of (what the drivers decode every reply with) against the emulator's own
+    table: a value packed by sim.tables at its address inside a longer block decodes to the same value,
+    for every register of every model the drivers know, signs included."""
+    m = driver_tables.ALL_MODELS[key]
+    reg = data.draw(st.sampled_from(sorted(m.registers, key=lambda r: r.value)))
+    r = m.registers[reg]
+    t = table(key)
+    spec = next(s for s in t.registers.values() if s.address == r.address and s.size == r.size)
+    lo, hi = spec.value_range()
+    v = data.draw(st.integers(lo, hi))
+    before, after = data.draw(st.binary(max_size=4)), data.draw(st.binary(max_size=4))
+    block = before + t.pack(spec.reg, v) + after
+    assert driver_tables.field_of(m, reg, r.address - len(before), block) == v
+    with pytest.raises(ValueError, match="not inside the block"):
+        driver_tables.field_of(m, reg, r.address - len(before), block[: len(before) + r.size - 1])
