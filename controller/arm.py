@@ -43,6 +43,9 @@ from armctl.drivers.tables import servo_model
 # IK settings for commanding a real arm: a generous budget (one solve per move)
 # and several solutions so the one nearest the present pose is taken.
 _IK_TIMEOUT = 0.25  # [s]
+# [s] for a first solution in each try but the last (then the next mode or the wider limits are tried):
+# 10x the 5 ms in which benchmarks/ik.py finds 99.9 % of reachable targets
+_IK_FIRST_TIMEOUT = 0.05
 _IK_SOLUTIONS = 8
 _POSITION_TOLERANCE = 1e-5  # [m]
 _CLIP_NOTICE = 1e-6  # [rad or m] a keyframe clipped by more than this into the calibrated limits is reported
@@ -233,12 +236,16 @@ class Arm:
         elif budget is not None:
             common.update(solutions=1, timeout=budget / (2 * len(tries)), seed=rng if rng is not None else 0)
         margin = _LIMIT_MARGIN * np.where(np.isfinite(upper - lower), upper - lower, 0.0)
+        plan = [(limits, t) for limits in ((lower + margin, upper - margin), (lower, upper)) for t in tries]
         res: ik.IKResult | None = None
-        for limits in ((lower + margin, upper - margin), (lower, upper)):
-            for mode, goal, axis in tries:
-                res = self.solver.solve(goal, q0, mode=mode, axis=axis, limits=limits, **common)  # type: ignore[arg-type]
-                if res.success:
-                    return res, mode
+        for k, (limits, (mode, goal, axis)) in enumerate(plan):
+            # a move's search gives up early on all but the last try (whose closest configuration
+            # says how far out an unreachable target is)
+            first = _IK_FIRST_TIMEOUT if not warm and budget is None and k < len(plan) - 1 else None
+            res = self.solver.solve(goal, q0, mode=mode, axis=axis, limits=limits, first_timeout=first,
+                                    **common)  # type: ignore[arg-type]
+            if res.success:
+                return res, mode
         assert res is not None
         return res, mode
 

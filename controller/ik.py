@@ -213,6 +213,7 @@ class Solver:
         max_iterations: int = 60,
         max_restarts: int = 1000,
         timeout: float | None = 0.01,
+        first_timeout: float | None = None,
         seed: int | np.random.Generator = 0,
         solutions: int = 1,
         check_collisions: bool = False,
@@ -239,7 +240,12 @@ class Solver:
             lookup table nearest to the target first, then random ones).
         timeout: time budget [s] for all attempts and the final polish of the closest
             configuration when none converged (None: only max_restarts bounds it,
-            and the result is deterministic). seed: of the random restarts.
+            and the result is deterministic). first_timeout: the budget [s] for the first
+            solution, at most ``timeout``: a search that has found none by then stops (and
+            polishes its closest configuration within it), one that has goes on collecting
+            ``solutions`` until ``timeout``; None: ``timeout`` alone. A reachable target is found
+            within a few milliseconds (benchmarks/ik.py), so a caller with a fallback (another
+            mode, other limits) loses little on an unreachable one. seed: of the random restarts.
         solutions: collect this many solutions (within the budgets) and return the
             one closest to q0; 1 returns the first.
         check_collisions: reject solutions where MuJoCo finds contacts between bodies
@@ -263,8 +269,11 @@ class Solver:
                         ("rest_gain", rest_gain)):  # fmt: skip
             if not (v > 0 and math.isfinite(v)):
                 raise ValueError(f"{name} must be a positive number; got {v}")
-        if timeout is not None and not timeout > 0:
-            raise ValueError(f"timeout must be positive or None; got {timeout}")
+        for name, v in (("timeout", timeout), ("first_timeout", first_timeout)):
+            if v is not None and not v > 0:
+                raise ValueError(f"{name} must be positive or None; got {v}")
+        if first_timeout is not None and timeout is not None:
+            first_timeout = min(first_timeout, timeout)
         for name, v, least in (("max_iterations", max_iterations, 1), ("max_restarts", max_restarts, 0),
                                ("solutions", solutions, 1)):  # fmt: skip
             if not isinstance(v, int) or v < least:
@@ -279,6 +288,7 @@ class Solver:
         # the search stops early enough to leave the polish of the closest configuration its share
         settings = Settings(position_tolerance, orientation_tolerance, max_iterations, rest_q, rest_gain,
                             None if timeout is None else start + (1.0 - _POLISH_SHARE) * timeout, clock)  # fmt: skip
+        first_deadline = None if first_timeout is None else start + (1.0 - _POLISH_SHARE) * first_timeout
         evaluate = evaluator(chain, goals, self._kernels)
         rng = seed if isinstance(seed, np.random.Generator) else None  # made on the first restart
 
@@ -300,7 +310,9 @@ class Solver:
             rank = (att.cost, len(hits) > 0)  # the closest, with its contacts reported
             if best is None or rank < best[0]:
                 best = (rank, att, hits)
-            out_of_time = settings.deadline is not None and clock() > settings.deadline
+            now = clock() if settings.deadline is not None or first_deadline is not None else 0.0
+            out_of_time = (settings.deadline is not None and now > settings.deadline) or (
+                not found and first_deadline is not None and now > first_deadline)
             if restarts >= max_restarts or out_of_time:
                 break
             restarts += 1
@@ -321,7 +333,8 @@ class Solver:
             reason = StopReason.TIMEOUT if out_of_time else StopReason.MAX_RESTARTS
             # Descend the best attempt to its minimum, the true closest configuration (bounded by
             # max_iterations and the rest of the budget: a caller wants the right distance, in time).
-            polish = dataclasses.replace(settings, deadline=None if timeout is None else start + timeout)
+            budget = timeout if first_timeout is None else first_timeout
+            polish = dataclasses.replace(settings, deadline=None if budget is None else start + budget)
             polished = descend(chain, data, evaluate, att.q, polish, polish=True)
             iterations += polished.iterations
             if polished.cost < att.cost:

@@ -238,6 +238,25 @@ def test_time_budget_ends_the_search() -> None:
     assert result.restarts < 20
 
 
+def test_first_timeout_ends_a_fruitless_search_early_and_a_fruitful_one_runs_on() -> None:
+    """``first_timeout``: no solution by then ends the search (at about that budget, not ``timeout``'s);
+    once one is found, the search for ``solutions`` goes on towards ``timeout`` (a 1 ms-per-reading clock)."""
+    chain = Chain.from_mjcf(FLOOR, "tip")
+    ticks = itertools.count(0.0, 1e-3)
+    late = solve(chain, [2.0, 0.0, 0.0], mode="position", timeout=1.0, first_timeout=0.02, clock=lambda: next(ticks))
+    ticks = itertools.count(0.0, 1e-3)
+    full = solve(chain, [2.0, 0.0, 0.0], mode="position", timeout=1.0, clock=lambda: next(ticks))
+    assert not late.success and late.reason is StopReason.TIMEOUT
+    assert late.restarts < 20 < full.restarts
+    assert late.position_error == pytest.approx(full.position_error, abs=1e-6)  # the same closest point
+    target = chain.fk(chain.random(np.random.default_rng(3)))[:3, 3]
+    ticks = itertools.count(0.0, 1e-3)
+    many = solve(chain, target, mode="position", timeout=1.0, first_timeout=0.02, solutions=8, clock=lambda: next(ticks))
+    assert many.success and many.restarts >= 7  # eight solutions, well past the first budget
+    with pytest.raises(ValueError, match="first_timeout"):
+        solve(chain, target, mode="position", first_timeout=0.0)
+
+
 def test_orientation_weights_of_zero_free_the_rotation(shared_arms: Path) -> None:
     chain = Chain.from_mjcf(shared_arms / "so101_menagerie.xml", "gripperframe")
     rng = np.random.default_rng(10)
