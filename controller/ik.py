@@ -378,18 +378,25 @@ class Solver:
         """
         chain = self.chain
         goal_p, goal_r, tool, seeds_q = ik_batch.parse(chain, targets, q0, mode, axis, tool_axis)
+
+        def one(i: int, restarts: int = max_restarts) -> IKResult:
+            """Target ``i`` by itself, from its seed (deterministic: no clock)."""
+            if mode == "pose":
+                X = np.eye(4)
+                X[:3, :3], X[:3, 3] = goal_r[i], goal_p[i]  # type: ignore[index]
+                task = Task(X, tip, "pose")
+            else:
+                task = Task(goal_p[i], tip, mode, None if goal_r is None else goal_r[i], tool)  # type: ignore[arg-type]
+            return self.solve([task], seeds_q[i], position_tolerance=position_tolerance, timeout=None,
+                              orientation_tolerance=orientation_tolerance, max_iterations=max_iterations,
+                              max_restarts=restarts, seed=seed + i, limits=limits)  # fmt: skip
+
+        def finish(i: int, restarts: int) -> tuple[np.ndarray, bool, float, float, int, int]:
+            r = one(i, restarts)
+            return np.asarray(r.q), r.success, r.position_error, r.orientation_error, r.iterations, r.restarts
+
         if any(j.kind is JointKind.BALL for j in chain.joints):  # rotation-vector terms branch per value
-            out = []
-            for i in range(len(goal_p)):
-                if mode == "pose":
-                    X = np.eye(4)
-                    X[:3, :3], X[:3, 3] = goal_r[i], goal_p[i]  # type: ignore[index]
-                    task = Task(X, tip, "pose")
-                else:
-                    task = Task(goal_p[i], tip, mode, None if goal_r is None else goal_r[i], tool)  # type: ignore[arg-type]
-                out.append(self.solve([task], seeds_q[i], position_tolerance=position_tolerance, timeout=None,
-                                      orientation_tolerance=orientation_tolerance, max_iterations=max_iterations,
-                                      max_restarts=max_restarts, seed=seed + i, limits=limits))  # fmt: skip
+            out = [one(i) for i in range(len(goal_p))]
             return ik_batch.BatchResult(
                 np.array([r.q for r in out]).reshape(len(out), chain.n), np.array([r.success for r in out], bool),
                 np.array([r.position_error for r in out]), np.array([r.orientation_error for r in out]),
@@ -400,7 +407,7 @@ class Solver:
         return ik_batch.solve_batch(chain, self._batch_kernel, self.table, np.array(self.data.max_step),
                                     chain.tip_index(tip) if tip is not None else 0, mode, goal_p, goal_r, tool, seeds_q,
                                     limits, position_tolerance, orientation_tolerance, max_iterations, max_restarts,
-                                    seed)  # fmt: skip
+                                    seed, finish)  # fmt: skip
 
 
 def _goals(chain: Chain, target: ArrayLike | Task | Sequence[Task], mode: Mode | None, axis: ArrayLike | None,

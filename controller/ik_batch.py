@@ -30,9 +30,13 @@ from armctl.controller.descent import ACTIVE_ROUNDS, HALVINGS, LAMBDA0, MU, NEAR
 from armctl.controller.chain_model import JointKind
 from armctl.controller.kinematics import Chain
 
-__all__ = ["BatchResult", "Kernel", "compile_kernel", "parse", "solve_batch"]
+__all__ = ["BatchResult", "Finish", "Kernel", "TAIL", "compile_kernel", "parse", "solve_batch"]
 
 _CHUNK = 16384  # targets per batch (bounds the memory of one iteration: about 1 kB per target)
+# When this few targets are left searching, a batched iteration costs about as much as it does for
+# thousands (numpy's fixed cost per call), and the last few hard targets would take hundreds of such
+# iterations: they are handed to ``finish`` (the solver target by target) instead.
+TAIL = 24
 _FREE_HINGE = math.pi  # random restarts of an unlimited hinge within +-this [rad] ...
 _FREE_SLIDE = 1.0  # ... and of an unlimited slide [m] (as ``Chain.random``)
 
@@ -183,10 +187,12 @@ def parse(chain: Chain, targets: ArrayLike, q0: ArrayLike | None, mode: str, axi
 def solve_batch(chain: Chain, kernel: Kernel, table: seeds.Table, max_step: NDArray, tip_index: int, mode: str,
                 goal_p: NDArray, goal_r: NDArray | None, tool: NDArray, seeds_q: NDArray,
                 limits: tuple[ArrayLike, ArrayLike] | None, position_tolerance: float, orientation_tolerance: float,
-                max_iterations: int, max_restarts: int, seed: int) -> BatchResult:  # fmt: skip
+                max_iterations: int, max_restarts: int, seed: int,
+                finish: Finish | None = None) -> BatchResult:  # fmt: skip
     """The vectorised solve of the arrays ``parse`` returns, in chunks of ``_CHUNK`` targets, with
     the chain's batched ``kernel``, lookup ``table`` and largest step per coordinate ``max_step``
-    (a chain without ball joints)."""
+    (a chain without ball joints). ``finish(i, restarts_left)``, if given, solves target ``i`` by
+    itself from its seed once no more than ``TAIL`` of a chunk are still searching."""
     M, n = len(goal_p), chain.n
     lower, upper = chain.lower.copy(), chain.upper.copy()
     if limits is not None:
@@ -199,11 +205,23 @@ def solve_batch(chain: Chain, kernel: Kernel, table: seeds.Table, max_step: NDAr
         b = min(M, a + _CHUNK)
         out = _solve_chunk(chain, kernel, table, tip_index, mode, goal_p[a:b], None if goal_r is None else goal_r[a:b],
                            tool, np.clip(seeds_q[a:b], lower, upper), lower, upper, max_step, position_tolerance,
-                           orientation_tolerance, max_iterations, max_restarts, rng)  # fmt: skip
+                           orientation_tolerance, max_iterations, max_restarts, rng,
+                           TAIL if finish is not None else 0)  # fmt: skip
         q_out[a:b] = out[0]
-        for r, v in zip(results, out[1:]):
+        for r, v in zip(results, out[1:-1]):
             r[a:b] = v
+        for i in out[-1]:  # the chunk's tail, target by target
+            g = a + int(i)
+            q, ok, pe, re, its, rs = finish(g, max(0, max_restarts - int(results[4][g])))  # type: ignore[misc]
+            if ok or pe + re < results[1][g] + results[2][g]:  # a solution, or a closer miss
+                q_out[g], results[0][g], results[1][g], results[2][g] = q, ok, pe, re
+            results[3][g] += its
+            results[4][g] += rs
     return BatchResult(q_out, *results)  # type: ignore[arg-type]
+
+
+#: ``finish(i, restarts_left) -> (q, success, position_error, orientation_error, iterations, restarts)``
+Finish = Callable[[int, int], tuple[NDArray, bool, float, float, int, int]]
 
 
 def _table_seeds(table: seeds.Table, tip: int, mode: str, goal_p: NDArray, goal_r: NDArray | None, tool: NDArray,
@@ -233,7 +251,9 @@ def _random(chain: Chain, lower: NDArray, upper: NDArray, rng: np.random.Generat
 
 def _solve_chunk(chain: Chain, kernel: Kernel, lookup: seeds.Table, tip: int, mode: str, goal_p: NDArray,
                  goal_r: NDArray | None, tool: NDArray, q: NDArray, lower: NDArray, upper: NDArray, max_step: NDArray, tol_p: float, tol_r: float,
-                 max_it: int, max_restarts: int, rng: np.random.Generator) -> tuple[NDArray, ...]:  # fmt: skip
+                 max_it: int, max_restarts: int, rng: np.random.Generator, tail: int = 0) -> tuple[NDArray, ...]:  # fmt: skip
+    """The batched search of one chunk; the last item returned is the indices still searching when no
+    more than ``tail`` of them were (their best so far in the other items), empty with ``tail`` 0."""
     m = len(goal_p)
     nearest = min(seeds.NEAREST, max_restarts)
     table = np.empty((m, nearest, chain.n))  # the table's nearest configurations per target, filled at its first restart
@@ -286,6 +306,8 @@ def _solve_chunk(chain: Chain, kernel: Kernel, lookup: seeds.Table, tip: int, mo
         active, cur, e, rows, cost, pe, re = active[keep], cur[keep], e[keep], rows[keep], cost[keep], pe[keep], re[keep]
         if not active.size:
             break
+        if active.size <= tail and m > tail:
+            return best_q, done, best_pe, best_re, iterations, restarts, active
         # one damped least-squares iteration for every target still searching
         lam = MU * cost + max(LAMBDA0, 1e-12)
         dq = _damped_step(rows, e, lam)
@@ -323,4 +345,4 @@ def _solve_chunk(chain: Chain, kernel: Kernel, lookup: seeds.Table, tip: int, mo
         e = np.where(descent[:, None], et, e)
         rows = np.where(descent[:, None, None], rowst, rows)
         cost, pe, re = np.where(descent, costt, cost), np.where(descent, pet, pe), np.where(descent, ret, re)
-    return best_q, done, best_pe, best_re, iterations, restarts
+    return best_q, done, best_pe, best_re, iterations, restarts, active[:0]
