@@ -2,15 +2,23 @@
 
 The TRAC-IK protocol (see benchmarks/protocol.py): N configurations sampled
 uniformly within the joint limits with a fixed seed, FK gives the target, every
-solver starts from the mid-range seed, and a solve counts when every error
-component is below 1e-5 (MuJoCo FK of the returned q, the same test for every
-solver) within a 5 ms budget. Modes: pose (6-D), position (3-D) and axis
-(position + the tool axis' direction).
+solver starts from the same seed (``--start``: the mid-range, the model's
+``home`` keyframe, or both, each a cell of its own), and a solve counts when
+every error component is below 1e-5 (MuJoCo FK of the returned q, the same test
+for every solver) within a 5 ms budget. Modes: pose (6-D), position (3-D) and
+axis (position + the tool axis' direction).
+
+Arms: the shipped ones (models/), three MuJoCo Menagerie arms when found, and
+with ``--random K`` the seeded random serial arms ``random_0`` .. ``random_{K-1}``
+(``armctl.models.random_arm``: 5-7 hinges and slides, random axes; tip site
+``tip``, tool axis z), written to the run's temporary folder. ``--all`` is the
+shipped and Menagerie arms; it takes the random ones only with ``--random``.
 
 Usage::
 
     python benchmarks/ik.py --arm so101 --n 10000
     python benchmarks/ik.py --all --json results.json
+    python benchmarks/ik.py --all --random 10 --start both --n 2000
     python benchmarks/ik.py --mjcf path/to/arm.xml --tip tool_site --axis 0 0 1
 
 Run from the repository root (or anywhere: the script puts the repository
@@ -43,8 +51,8 @@ import numpy as np  # noqa: E402
 
 from benchmarks import peers  # noqa: E402
 from benchmarks.protocol import (  # noqa: E402
-    BUDGET_S, MODES, TOLERANCE, CellResult, Checker, Mode, Problem, TargetSet, make_problem, run_cell,
-    sample_targets)
+    BUDGET_S, MODES, STARTS, TOLERANCE, CellResult, Checker, Mode, Problem, Start, TargetSet, make_problem,
+    run_cell, sample_targets)
 
 #: External arms: label -> (file in the shared arms folder, tip, tool axis in the tip frame).
 MENAGERIE: dict[str, tuple[str, str, tuple[float, float, float]]] = {
@@ -54,6 +62,10 @@ MENAGERIE: dict[str, tuple[str, str, tuple[float, float, float]]] = {
 }
 #: Solvers whose cells run the full N (up to ``--cell-seconds``); the others stop at ``--peer-seconds``.
 FULL_N = ("armctl", "trac_ik")
+#: Label of random arm ``k`` (``random_arm(k)``); its tip site and tool axis (in the tip frame).
+RANDOM_PREFIX = "random_"
+RANDOM_TIP = "tip"
+RANDOM_AXIS = (0.0, 0.0, 1.0)
 
 
 # ---------------------------------------------------------------------------
@@ -106,6 +118,17 @@ def menagerie_problem(name: str, modes: tuple[Mode, ...] | None = None,
     return make_problem(name, folder / file, tip, None, np.array(axis if axis is not None else tool), modes)
 
 
+def random_problem(seed: int, workdir: Path, modes: tuple[Mode, ...] | None = None,
+                   axis: Sequence[float] | None = None) -> Problem:
+    """Random arm ``seed`` (``armctl.models.random_arm``), its MJCF written to ``workdir``."""
+    from armctl.models.random_arm import random_arm
+
+    label = f"{RANDOM_PREFIX}{seed}"
+    path = workdir / f"{label}.xml"
+    path.write_text(random_arm(seed), encoding="utf-8")
+    return make_problem(label, path, RANDOM_TIP, None, np.array(axis if axis is not None else RANDOM_AXIS), modes)
+
+
 # ---------------------------------------------------------------------------
 # batch mode
 # ---------------------------------------------------------------------------
@@ -120,6 +143,7 @@ class BatchResult:
     targets: int
     solved: int
     seconds: float
+    start: str = "mid"
 
     @property
     def per_second(self) -> float:
@@ -145,8 +169,8 @@ def _pool_solve(indices: Sequence[int]) -> list[np.ndarray | None]:
 
 
 def run_batch(problem: Problem, targets: TargetSet, mode: Mode, workers: int = 2,
-              budget_s: float = BUDGET_S) -> BatchResult | None:
-    """Solve all targets at once with armctl and measure solves per second.
+              budget_s: float = BUDGET_S, start: Start = "mid") -> BatchResult | None:
+    """Solve all targets at once with armctl from the ``start`` configuration and measure solves per second.
 
     Uses ``controller.ik.solve_batch``/``solve_many`` when it exists, else a
     fork-based process pool of ``workers`` processes, each running the same
@@ -161,7 +185,9 @@ def run_batch(problem: Problem, targets: TargetSet, mode: Mode, workers: int = 2
 
     batch_fn = getattr(ik, "solve_batch", None) or getattr(ik, "solve_many", None)
     checker = Checker(problem)
-    q0 = problem.seed
+    q0 = problem.start(start)
+    if q0 is None:
+        return None
     qs: list[np.ndarray | None] | None = None
     if batch_fn is not None:
         calls = [solver.call_args(t) for t in targets.targets]
@@ -189,7 +215,7 @@ def run_batch(problem: Problem, targets: TargetSet, mode: Mode, workers: int = 2
         qs = [q for part in parts for q in part]
         method = f"process pool x{workers}"
     solved = sum(checker.judge(q, t, mode) == "ok" for q, t in zip(qs, targets.targets))
-    return BatchResult(problem.label, mode, method, len(qs), solved, seconds)
+    return BatchResult(problem.label, mode, method, len(qs), solved, seconds, start)
 
 
 # ---------------------------------------------------------------------------
@@ -224,11 +250,20 @@ def _num(x: float | None, fmt: str = "{:.3f}") -> str:
     return "-" if x is None or (isinstance(x, float) and math.isnan(x)) else fmt.format(x)
 
 
+def start_label(problem: Problem, start: Start) -> str:
+    """How a table names the start: ``start mid`` or ``start home (q = ...)``."""
+    if start == "mid":
+        return "start mid (middle of the ranges)"
+    q = problem.start(start)
+    return f"start {start} (keyframe, q = " + ("none" if q is None else " ".join(f"{v:.4g}" for v in q)) + ")"
+
+
 def cell_table(problem: Problem, mode: Mode, cells: list[CellResult], n: int, seed: int,
-               budget_s: float, tol: float) -> str:
-    """Plain-text table of one arm and mode."""
+               budget_s: float, tol: float, start: Start = "mid") -> str:
+    """Plain-text table of one arm, mode and start."""
     ch = problem.chain
-    head = (f"{problem.label} · {mode} · {ch.n} joints, tip {ch.tip_kind} {problem.tip}"
+    head = (f"{problem.label} · {mode} · {start_label(problem, start)} · {ch.n} joints, tip {ch.tip_kind} "
+            f"{problem.tip}"
             + (f", axis {tuple(float(v) for v in problem.axis_E)}" if mode == "axis" else "")
             + f" · N={n}, seed {seed}, budget {budget_s * 1e3:g} ms, tol {tol:g}")
     rows = [f"{'solver':<11} {'targets':>7} {'solve %':>8} {'mean':>8} {'median':>8} {'p95':>8} {'iters':>6}  notes"]
@@ -250,29 +285,43 @@ def cell_table(problem: Problem, mode: Mode, cells: list[CellResult], n: int, se
 
 
 def markdown_table(cells: list[CellResult], solvers: Sequence[str]) -> str:
-    """One Markdown table of every arm and mode: "rate % · mean / median ms" per solver (for README's results)."""
-    head = "| arm | mode | " + " | ".join(solvers) + " |\n| --- | --- |" + " --- |" * len(solvers)
-    by = {(c.arm, c.mode, c.solver): c for c in cells}
-    keys = list(dict.fromkeys((c.arm, c.mode) for c in cells))
+    """One Markdown table of every arm, mode and start: "rate % · mean / median ms" per solver (for
+    README's results)."""
+    head = "| arm | mode | start | " + " | ".join(solvers) + " |\n| --- | --- | --- |" + " --- |" * len(solvers)
+    by = {(c.arm, c.mode, c.start, c.solver): c for c in cells}
+    keys = list(dict.fromkeys((c.arm, c.mode, c.start) for c in cells))
     rows = []
-    for arm, mode in keys:
+    for arm, mode, start in keys:
         parts = []
         for s in solvers:
-            c = by.get((arm, mode, s))
+            c = by.get((arm, mode, start, s))
             if c is None or c.na or not c.attempted:
                 parts.append("n/a")
             else:
                 cap = f" ({c.attempted})" if c.capped else ""
                 parts.append(f"{c.rate:.2f}% · {c.mean_ms:.3f} / {c.median_ms:.3f}{cap}")
-        rows.append(f"| {arm} | {mode} | " + " | ".join(parts) + " |")
+        rows.append(f"| {arm} | {mode} | {start} | " + " | ".join(parts) + " |")
     return head + "\n" + "\n".join(rows) + "\n"
 
 
-def goals(cells: list[CellResult]) -> list[dict[str, str]]:
-    """Check the stated goals against the measured cells; each row says plainly whether it is met."""
-    out: list[dict[str, str]] = []
-    by = {(c.arm, c.mode, c.solver): c for c in cells if not c.na and c.attempted}
-    arms_modes = sorted({(c.arm, c.mode) for c in cells}, key=lambda k: (k[0], MODES.index(k[1])))
+#: The goals (issue 15), one source for the numbers the checks and their texts use.
+GOAL_RATE = 99.9  # [%] armctl's solve rate, every arm, mode and start
+GOAL_TRAC_IK_RATIO = 0.5  # armctl's mean time at most this times TRAC-IK's
+GOAL_MINK_SPEEDUP = 10.0  # armctl at least this many times faster than mink, at an equal or better rate
+GOAL_MEDIAN_MS = 0.1  # [ms] position and axis medians
+
+
+def goals(cells: list[CellResult]) -> list[dict[str, Any]]:
+    """Check the goals against the measured cells, one row per goal, arm, mode and start.
+
+    Each row: ``goal``, ``arm``, ``mode``, ``start``, ``value`` (text), ``x`` (the measured number in
+    the goal's unit), ``worse`` (``"low"`` or ``"high"``: which way ``x`` falls short) and ``met``
+    ("yes", or "NO: " and what falls short).
+    """
+    out: list[dict[str, Any]] = []
+    by = {(c.arm, c.mode, c.start, c.solver): c for c in cells if not c.na and c.attempted}
+    keys = sorted({(c.arm, c.mode, c.start) for c in cells},
+                  key=lambda k: (k[0], MODES.index(k[1]), STARTS.index(k[2])))  # type: ignore[arg-type]
 
     def why(c: CellResult) -> str:
         text = ", ".join(f"{v} {k}" for k, v in sorted(c.failures.items())) or "-"
@@ -280,46 +329,69 @@ def goals(cells: list[CellResult]) -> list[dict[str, str]]:
             text += "; armctl stopped by " + ", ".join(f"{k} in {v}" for k, v in sorted(c.failure_stops.items()))
         return text
 
-    for arm, mode in arms_modes:
-        a = by.get((arm, mode, "armctl"))
+    for arm, mode, start in keys:
+        a = by.get((arm, mode, start, "armctl"))
         if a is None:
             continue
-        met = a.rate >= 99.9
-        out.append({"goal": "armctl solve rate >= 99.9%", "arm": arm, "mode": mode,
-                    "value": f"{a.rate:.2f}% of {a.attempted}",
-                    "met": "yes" if met else f"NO: {a.attempted - a.solved} failed ({why(a)})"})
-        t = by.get((arm, mode, "trac_ik"))
+        row = {"arm": arm, "mode": mode, "start": start}
+        met = a.rate >= GOAL_RATE
+        out.append(dict(row, goal=f"armctl solve rate >= {GOAL_RATE:g}%", value=f"{a.rate:.2f}% of {a.attempted}",
+                        x=a.rate, worse="low",
+                        met="yes" if met else f"NO: {a.attempted - a.solved} failed ({why(a)})"))
+        t = by.get((arm, mode, start, "trac_ik"))
         if t is not None:
-            met = a.mean_ms <= t.mean_ms
-            out.append({"goal": "armctl mean time <= TRAC-IK's", "arm": arm, "mode": mode,
-                        "value": f"{a.mean_ms:.3f} vs {t.mean_ms:.3f} ms",
-                        "met": "yes" if met else f"NO: armctl {a.mean_ms / t.mean_ms:.2f}x TRAC-IK's mean"})
-        k = by.get((arm, mode, "mink"))
+            ratio = a.mean_ms / t.mean_ms if t.mean_ms > 0 else float("inf")
+            met = ratio <= GOAL_TRAC_IK_RATIO
+            out.append(dict(row, goal=f"armctl mean <= {GOAL_TRAC_IK_RATIO:g}x TRAC-IK's",
+                            value=f"{a.mean_ms:.3f} vs {t.mean_ms:.3f} ms = {ratio:.2f}x", x=ratio, worse="high",
+                            met="yes" if met else f"NO: armctl {ratio:.2f}x TRAC-IK's mean"))
+        k = by.get((arm, mode, start, "mink"))
         if k is not None:
             ratio = k.mean_ms / a.mean_ms if a.mean_ms > 0 else float("inf")
             ok_rate = a.rate >= k.rate
-            met = ratio >= 10.0 and ok_rate
             limits = []
-            if ratio < 10.0:
+            if ratio < GOAL_MINK_SPEEDUP:
                 limits.append(f"only {ratio:.1f}x faster")
             if not ok_rate:
                 limits.append(f"solve rate {a.rate:.2f}% < mink's {k.rate:.2f}%")
-            out.append({"goal": ">= 10x faster than mink, rate >= mink's", "arm": arm, "mode": mode,
-                        "value": f"{ratio:.1f}x, {a.rate:.2f}% vs {k.rate:.2f}%",
-                        "met": "yes" if met else "NO: " + "; ".join(limits)})
+            out.append(dict(row, goal=f">= {GOAL_MINK_SPEEDUP:g}x faster than mink, rate >= mink's",
+                            value=f"{ratio:.1f}x, {a.rate:.2f}% vs {k.rate:.2f}%", x=ratio if ok_rate else 0.0,
+                            worse="low", met="yes" if not limits else "NO: " + "; ".join(limits)))
         if mode in ("position", "axis"):
-            met = a.median_ms <= 0.1
-            out.append({"goal": f"{mode} median <= 0.1 ms", "arm": arm, "mode": mode,
-                        "value": f"{a.median_ms:.3f} ms",
-                        "met": "yes" if met else f"NO: median {a.median_ms / 0.1:.2f}x the goal"})
+            met = a.median_ms <= GOAL_MEDIAN_MS
+            out.append(dict(row, goal=f"{mode} median <= {GOAL_MEDIAN_MS:g} ms", value=f"{a.median_ms:.3f} ms",
+                            x=a.median_ms, worse="high",
+                            met="yes" if met else f"NO: median {a.median_ms / GOAL_MEDIAN_MS:.2f}x the goal"))
     return out
 
 
-def goals_table(rows: list[dict[str, str]]) -> str:
+def goals_table(rows: list[dict[str, Any]]) -> str:
     """Plain-text table of :func:`goals`."""
-    lines = [f"{'goal':<40} {'arm':<16} {'mode':<9} {'value':<26} goal met?"]
-    lines += [f"{r['goal']:<40} {r['arm']:<16} {r['mode']:<9} {r['value']:<26} {r['met']}" for r in rows]
+    lines = [f"{'goal':<42} {'arm':<16} {'mode':<9} {'start':<6} {'value':<30} goal met?"]
+    lines += [f"{r['goal']:<42} {r['arm']:<16} {r['mode']:<9} {r['start']:<6} {r['value']:<30} {r['met']}"
+              for r in rows]
     return "\n".join(lines) + "\n"
+
+
+def goals_summary(rows: list[dict[str, Any]], worst: int = 6) -> list[str]:
+    """One line per goal: "met" on all its cells, or "NOT met" with how many cells fall short and the
+    worst of them (arm/mode/start: value)."""
+    out = []
+    for goal in dict.fromkeys(r["goal"] for r in rows):
+        mine = [r for r in rows if r["goal"] == goal]
+        short = [r for r in mine if r["met"] != "yes"]
+        xs = [r["x"] for r in mine]
+        span = f"{min(xs):.3g}-{max(xs):.3g}" if xs else "-"
+        starts = ", ".join(sorted({r["start"] for r in mine}))
+        if not short:
+            out.append(f"{goal}: met on all {len(mine)} cells (starts {starts}; range {span})")
+            continue
+        short.sort(key=lambda r: r["x"], reverse=short[0]["worse"] == "high")  # worst first
+        shown = "; ".join(f"{r['arm']}/{r['mode']}/{r['start']} {r['value']}" for r in short[:worst])
+        more = f"; and {len(short) - worst} more" if len(short) > worst else ""
+        out.append(f"{goal}: NOT met on {len(short)} of {len(mine)} cells (range {span}); "
+                   f"worst: {shown}{more}")
+    return out
 
 
 # ---------------------------------------------------------------------------
@@ -331,8 +403,16 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--arm", action="append", default=[],
-                   help="arm label (project arm or one of " + ", ".join(MENAGERIE) + "); repeatable")
-    p.add_argument("--all", action="store_true", help="every project arm and every external arm found")
+                   help="arm label (project arm, one of " + ", ".join(MENAGERIE)
+                   + f", or {RANDOM_PREFIX}K for random arm K); repeatable")
+    p.add_argument("--all", action="store_true",
+                   help="every project arm and every external arm found (random arms only with --random)")
+    p.add_argument("--random", type=int, default=0, metavar="K",
+                   help=f"also the random serial arms {RANDOM_PREFIX}0 .. {RANDOM_PREFIX}K-1 (tip site "
+                   f"{RANDOM_TIP!r}, tool axis z)")
+    p.add_argument("--start", choices=("mid", "home", "both"), default="mid",
+                   help="where every solver starts: the middle of the joint ranges (default), the model's "
+                   "home keyframe, or both (a cell each)")
     p.add_argument("--mjcf", type=Path, help="benchmark this MJCF/URDF file (with --tip)")
     p.add_argument("--tip", help="tip site or body of --mjcf")
     p.add_argument("--base", default=None, help="base body of --mjcf (default: world)")
@@ -356,20 +436,26 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def select_problems(args: argparse.Namespace) -> tuple[list[Problem], list[str]]:
-    """Problems named on the command line, and notes on the ones skipped."""
+def select_problems(args: argparse.Namespace, workdir: Path) -> tuple[list[Problem], list[str]]:
+    """Problems named on the command line (random arms written to ``workdir``), and notes on the ones skipped."""
     modes = tuple(m.strip() for m in args.modes.split(",")) if args.modes else None
     if modes is not None:
         bad = [m for m in modes if m not in MODES]
         if bad:
             raise SystemExit(f"unknown mode(s) {', '.join(bad)}; choose from {', '.join(MODES)}")
+    if args.random < 0:
+        raise SystemExit(f"--random takes a count >= 0, got {args.random}")
     labels = list(args.arm)
     if args.all:
         labels += [a for a in project_arms() + list(MENAGERIE) if a not in labels]
+    labels += [a for a in (f"{RANDOM_PREFIX}{k}" for k in range(args.random)) if a not in labels]
     problems, skipped = [], []
     known = project_arms()
     for label in labels:
-        if label in MENAGERIE:
+        number = label[len(RANDOM_PREFIX):]
+        if label.startswith(RANDOM_PREFIX) and number.isdigit():
+            pr = random_problem(int(number), workdir, modes, args.axis)
+        elif label in MENAGERIE:
             pr = menagerie_problem(label, modes, args.axis)
             if pr is None:
                 skipped.append(f"{label}: external arm models not found "
@@ -378,7 +464,8 @@ def select_problems(args: argparse.Namespace) -> tuple[list[Problem], list[str]]
         elif label in known:
             pr = project_problem(label, modes, args.axis)
         else:
-            raise SystemExit(f"unknown arm {label!r}; known: {', '.join(known + list(MENAGERIE))}")
+            raise SystemExit(f"unknown arm {label!r}; known: {', '.join(known + list(MENAGERIE))}, "
+                             f"{RANDOM_PREFIX}K")
         problems.append(pr)
     if args.mjcf:
         if not args.tip:
@@ -386,60 +473,57 @@ def select_problems(args: argparse.Namespace) -> tuple[list[Problem], list[str]]
         axis = args.axis if args.axis is not None else default_axis(args.mjcf.stem)
         problems.append(make_problem(args.mjcf.stem, args.mjcf, args.tip, args.base, np.array(axis), modes))
     if not problems and not skipped:
-        raise SystemExit("nothing to benchmark: give --arm, --all or --mjcf/--tip")
+        raise SystemExit("nothing to benchmark: give --arm, --all, --random K or --mjcf/--tip")
     return problems, skipped
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the benchmark; prints tables and returns 0."""
     args = build_parser().parse_args(argv)
-    problems, skipped = select_problems(args)
     names = [s.strip() for s in args.solvers.split(",") if s.strip()]
     unknown = [s for s in names if s not in peers.SOLVERS]
     if unknown:
         raise SystemExit(f"unknown solver(s) {', '.join(unknown)}; choose from {', '.join(peers.SOLVERS)}")
+    starts: tuple[Start, ...] = STARTS if args.start == "both" else (args.start,)
     budget = args.budget_ms * 1e-3
-    info = machine_info()
-    print(f"machine: {info['cpu']}, {info['cores']} cores, load {info['load_average']}, "
-          f"Python {info['python']}, {info['date']}, commit {info['commit']}")
-    print("versions: " + ", ".join(f"{k} {v}" for k, v in info["versions"].items()))
-    print(f"protocol: N={args.n} uniform samples in the joint limits (seed {args.seed}), mid-range seed, "
-          f"success = every error component < {args.tol:g} (MuJoCo FK) within {args.budget_ms:g} ms; "
-          f"caps: armctl/TRAC-IK {args.cell_seconds:g} s, other peers {args.peer_seconds:g} s per arm/mode\n")
-    for s in skipped:
-        print(f"skipped {s}\n")
-    cells: list[CellResult] = []
-    batches: list[BatchResult] = []
-    t_run = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="armctl-bench-") as tmp:
+        problems, skipped = select_problems(args, Path(tmp))
+        info = machine_info()
+        print(f"machine: {info['cpu']}, {info['cores']} cores, load {info['load_average']}, "
+              f"Python {info['python']}, {info['date']}, commit {info['commit']}")
+        print("versions: " + ", ".join(f"{k} {v}" for k, v in info["versions"].items()))
+        print(f"protocol: N={args.n} uniform samples in the joint limits (seed {args.seed}), "
+              f"start{'s' if len(starts) > 1 else ''} {' and '.join(starts)} (mid = middle of the ranges, "
+              f"home = the model's home keyframe, clipped into the limits), "
+              f"success = every error component < {args.tol:g} (MuJoCo FK) within {args.budget_ms:g} ms; "
+              f"caps: armctl/TRAC-IK {args.cell_seconds:g} s, other peers {args.peer_seconds:g} s per cell\n")
+        for pr in problems:
+            for start in starts:
+                if pr.no_start(start):
+                    note = f"{pr.label}: no {start} cells ({pr.no_start(start)})"
+                    skipped.append(note)
+        for s in skipped:
+            print(f"skipped {s}\n")
+        cells: list[CellResult] = []
+        batches: list[BatchResult] = []
+        t_run = time.perf_counter()
         for pr in problems:
             solvers = [peers.make_solver(nm, pr, Path(tmp), budget, args.tol) for nm in names]
             checker = Checker(pr, args.tol)
-            targets = sample_targets(pr, args.n, args.seed)  # the same targets in every mode
+            targets = sample_targets(pr, args.n, args.seed)  # the same targets in every mode and start
             for mode in MODES:
                 if mode not in pr.modes:
                     if mode in pr.skipped:
                         print(f"{pr.label} · {mode}: n/a ({pr.skipped[mode]})\n")
                     continue
-                mode_cells = []
-                for s in solvers:
-                    cap = args.cell_seconds if s.name in FULL_N else args.peer_seconds
-                    mode_cells.append(run_cell(s, checker, targets, mode, budget_s=budget,
-                                               max_seconds=cap or None))
-                cells += mode_cells
-                print(cell_table(pr, mode, mode_cells, args.n, args.seed, budget, args.tol), flush=True)
-                if not args.no_batch and "armctl" in names:
-                    b = run_batch(pr, targets, mode, args.workers, budget)
-                    if b is not None:
-                        batches.append(b)
-                        serial = next((1e3 / c.mean_ms for c in mode_cells
-                                       if c.solver == "armctl" and c.attempted), float("nan"))
-                        print(f"batch ({b.method}): {b.targets} targets in {b.seconds:.2f} s = "
-                              f"{b.per_second:,.0f} solves/s (one at a time above: {serial:,.0f}/s), "
-                              f"{100.0 * b.solved / b.targets:.2f}% solved\n", flush=True)
+                for start in starts:
+                    if pr.no_start(start):
+                        continue
+                    cells += run_start(pr, solvers, checker, targets, mode, start, args, batches)
     goal_rows = goals(cells)
     if goal_rows:
         print("goals\n" + goals_table(goal_rows))
+        print("goals, in short\n" + "\n".join(goals_summary(goal_rows)) + "\n")
     if args.markdown and cells:
         print(markdown_table(cells, names))
     elapsed = time.perf_counter() - t_run
@@ -449,19 +533,41 @@ def main(argv: Sequence[str] | None = None) -> int:
             "machine": info,
             "settings": {"n": args.n, "seed": args.seed, "budget_ms": args.budget_ms, "tol": args.tol,
                          "peer_seconds": args.peer_seconds, "cell_seconds": args.cell_seconds,
-                         "solvers": names},
+                         "solvers": names, "random": args.random, "starts": list(starts)},
             "arms": [{"label": p.label, "mjcf": p.mjcf.name, "tip": p.tip, "base": p.base,
                       "joints": list(p.chain.joint_names), "axis": p.axis_E.tolist(), "modes": list(p.modes),
-                      "skipped_modes": p.skipped} for p in problems],
+                      "skipped_modes": p.skipped, "home": None if p.home is None else p.home.tolist()}
+                     for p in problems],
             "cells": [dict(asdict(c), rate=c.rate) for c in cells],
             "batch": [dict(asdict(b), per_second=b.per_second) for b in batches],
             "goals": goal_rows,
+            "goals_summary": goals_summary(goal_rows),
             "skipped": skipped,
             "wall_seconds": elapsed,
         }
         args.json.write_text(json.dumps(doc, indent=2, default=float) + "\n")
         print(f"wrote {args.json}")
     return 0
+
+
+def run_start(pr: Problem, solvers: list[Any], checker: Checker, targets: TargetSet, mode: Mode, start: Start,
+              args: argparse.Namespace, batches: list[BatchResult]) -> list[CellResult]:
+    """Every solver on one arm, mode and start (and the batch run): prints the cell table, returns the cells."""
+    budget = args.budget_ms * 1e-3
+    cells = []
+    for s in solvers:
+        cap = args.cell_seconds if s.name in FULL_N else args.peer_seconds
+        cells.append(run_cell(s, checker, targets, mode, budget_s=budget, max_seconds=cap or None, start=start))
+    print(cell_table(pr, mode, cells, args.n, args.seed, budget, args.tol, start), flush=True)
+    if not args.no_batch and any(s.name == "armctl" for s in solvers):
+        b = run_batch(pr, targets, mode, args.workers, budget, start)
+        if b is not None:
+            batches.append(b)
+            serial = next((1e3 / c.mean_ms for c in cells if c.solver == "armctl" and c.attempted), float("nan"))
+            print(f"batch ({b.method}, start {start}): {b.targets} targets in {b.seconds:.2f} s = "
+                  f"{b.per_second:,.0f} solves/s (one at a time above: {serial:,.0f}/s), "
+                  f"{100.0 * b.solved / b.targets:.2f}% solved\n", flush=True)
+    return cells
 
 
 if __name__ == "__main__":

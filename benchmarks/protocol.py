@@ -2,7 +2,9 @@
 
 Targets are FK of joint configurations sampled uniformly within the joint
 limits with a fixed seed, so every target is reachable. Every solver starts from
-the mid-range seed. A solve succeeds when, measured by this module with MuJoCo
+the same configuration, TRAC-IK's two seeds: the middle of the joint ranges
+(start ``mid``) or the model's ``home`` keyframe (start ``home``, clipped into
+the limits; an arm whose model has no such keyframe has no home cells). A solve succeeds when, measured by this module with MuJoCo
 FK (``mj_kinematics``) from the solver's returned configuration:
 
 * every component of the error is below the tolerance (default 1e-5):
@@ -36,6 +38,11 @@ from benchmarks.urdf_export import UrdfChain, export_urdf
 
 Mode = Literal["pose", "position", "axis"]
 MODES: tuple[Mode, ...] = ("pose", "position", "axis")
+#: Where every solver starts: the middle of the joint ranges, or the model's ``home`` keyframe.
+Start = Literal["mid", "home"]
+STARTS: tuple[Start, ...] = ("mid", "home")
+#: Name of the keyframe of the ``home`` start.
+HOME_KEYFRAME = "home"
 
 #: Default per-component tolerance [m or rad].
 TOLERANCE = 1e-5
@@ -98,6 +105,40 @@ class Problem:
     def seed(self) -> np.ndarray:
         """The mid-range seed configuration, shape (n,)."""
         return 0.5 * (self.chain.lower + self.chain.upper)
+
+    @cached_property
+    def home(self) -> np.ndarray | None:
+        """The chain's coordinates in the model's ``home`` keyframe, clipped into the limits (a ball
+        joint into its cone), shape (n,); None when the model has no such keyframe."""
+        m = self.chain.model
+        k = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_KEY, HOME_KEYFRAME)
+        if k < 0:
+            return None
+        q = self.chain.from_qpos(np.array(m.key_qpos[k], dtype=float))
+        for j in self.chain.joints:
+            s = slice(j.index, j.index + j.size)
+            if j.type == "ball":
+                norm = float(np.linalg.norm(q[s]))
+                if norm > j.cone:  # type: ignore[operator]
+                    q[s] *= j.cone / norm  # type: ignore[operator]
+            else:
+                q[s] = np.clip(q[s], self.chain.lower[s], self.chain.upper[s])
+        return q
+
+    def start(self, which: Start) -> np.ndarray | None:
+        """The configuration every solver starts from (a copy), shape (n,); None if the model has no
+        ``home`` keyframe and ``which`` is ``"home"``."""
+        if which == "mid":
+            return self.seed
+        if which == "home":
+            return None if self.home is None else self.home.copy()
+        raise ValueError(f"unknown start {which!r}; choose from {', '.join(STARTS)}")
+
+    def no_start(self, which: Start) -> str | None:
+        """Why the arm has no ``which`` start (None if it has one)."""
+        if self.start(which) is None:
+            return f"the model ({self.mjcf.name}) has no {HOME_KEYFRAME!r} keyframe"
+        return None
 
     @cached_property
     def X_WB(self) -> np.ndarray:
@@ -297,6 +338,7 @@ class CellResult:
     mode: str
     solver: str
     requested: int
+    start: str = "mid"
     attempted: int = 0
     solved: int = 0
     mean_ms: float = float("nan")
@@ -316,16 +358,18 @@ class CellResult:
 
 def run_cell(solver: Solver, checker: Checker, targets: TargetSet, mode: Mode, *,
              budget_s: float = BUDGET_S, max_seconds: float | None = None, warmup: int = 3,
-             clock: Callable[[], float] = time.perf_counter) -> CellResult:
-    """Solve every target (until ``max_seconds`` of wall time), timing each call, and judge each answer."""
+             clock: Callable[[], float] = time.perf_counter, start: Start = "mid") -> CellResult:
+    """Solve every target from the ``start`` configuration (until ``max_seconds`` of wall time),
+    timing each call, and judge each answer."""
     problem = checker.problem
-    res = CellResult(arm=problem.label, mode=mode, solver=solver.name, requested=len(targets.targets))
-    reason = solver.unsupported(mode)
-    if reason:
+    res = CellResult(arm=problem.label, mode=mode, solver=solver.name, requested=len(targets.targets),
+                     start=start)
+    q0 = problem.start(start)
+    reason = solver.unsupported(mode) or problem.no_start(start)
+    if reason or q0 is None:
         res.na = reason
         return res
     solver.prepare(mode)
-    q0 = problem.seed
     for t in targets.targets[:warmup]:  # first calls (lazy imports, caches) stay out of the timing
         try:
             solver.solve(t, q0.copy())

@@ -5,7 +5,11 @@ about one in five, slides), each joint's axis a random direction (a third of the
 body's axes, as real arms mostly have), random link offsets (20-250 mm) and body rotations, random
 limits (hinges 60-350 deg wide, off-centre; slides 50-300 mm), and a ``tip`` site at a random
 offset from the last body. Every body carries a small capsule along its link (no collisions:
-``contype`` 0) so the arm can be drawn. The same seed gives the same arm on every machine.
+``contype`` 0) so the arm can be drawn. The model has a ``home`` keyframe: every joint at zero,
+clipped into its range (a range that does not hold zero puts that joint at its nearer limit), so the
+benchmark's second start (TRAC-IK's protocol seeds from the mid-range and from ``home``) is defined
+on every random arm; it draws nothing from the generator, so the kinematics of a seed do not depend
+on it. The same seed gives the same arm on every machine.
 
 ::
 
@@ -34,6 +38,7 @@ def random_arm(seed: int, joints: int | None = None) -> str:
     lines = [f'<mujoco model="random_arm_{seed}">', '  <compiler angle="radian"/>',
              '  <option gravity="0 0 -9.81"/>', "  <worldbody>"]
     depth = "    "
+    home: list[float] = []  # every joint's zero, clipped into its range
     offset = _offset(rng, first=True)
     for k in range(n):
         lines.append(f'{depth}<body name="link{k}" pos="{_v(offset)}" quat="{_v(_quat(rng))}">')
@@ -42,11 +47,13 @@ def random_arm(seed: int, joints: int | None = None) -> str:
             lo = float(rng.uniform(-0.15, 0.0))
             hi = lo + float(rng.uniform(0.05, 0.3))
             lines.append(f'{depth}  <joint name="j{k}" type="slide" axis="{_v(axis)}" range="{lo:.4f} {hi:.4f}"/>')
+            home.append(_clip_zero(f"{lo:.4f}", f"{hi:.4f}"))
         else:
             width = math.radians(float(rng.uniform(60.0, 350.0)))
             centre = float(rng.uniform(-0.5, 0.5)) * (2.0 * math.pi - width) / 2.0
             lines.append(f'{depth}  <joint name="j{k}" type="hinge" axis="{_v(axis)}" '
                          f'range="{centre - width / 2.0:.4f} {centre + width / 2.0:.4f}"/>')
+            home.append(_clip_zero(f"{centre - width / 2.0:.4f}", f"{centre + width / 2.0:.4f}"))
         offset = _offset(rng, first=False)  # to the next joint (or the tip)
         lines.append(f'{depth}  <geom type="capsule" fromto="0 0 0 {_v(offset * 0.9)}" size="0.01" contype="0" '
                      f'conaffinity="0" mass="0.1"/>')
@@ -55,8 +62,14 @@ def random_arm(seed: int, joints: int | None = None) -> str:
     for k in reversed(range(n)):
         depth = depth[:-2]
         lines.append(f"{depth}</body>")
-    lines += ["  </worldbody>", "</mujoco>", ""]
+    lines += ["  </worldbody>", "  <keyframe>", f'    <key name="home" qpos="{_v(np.array(home))}"/>',
+              "  </keyframe>", "</mujoco>", ""]
     return "\n".join(lines)
+
+
+def _clip_zero(lower: str, upper: str) -> float:
+    """Zero clipped into the range as written in the MJCF (so the keyframe lies exactly inside it)."""
+    return min(max(0.0, float(lower)), float(upper))
 
 
 def _offset(rng: np.random.Generator, *, first: bool) -> np.ndarray:

@@ -2,8 +2,10 @@
 
 Checks that the success test judges answers right (an exact configuration
 passes, a perturbed one, one outside the limits or a late one fails), that the
-MJCF→URDF export reproduces MuJoCo's FK, and that the harness runs armctl and
-each installed peer on a handful of targets.
+MJCF→URDF export reproduces MuJoCo's FK (shipped, Menagerie and random arms,
+slides and arbitrary axes included, and as each installed URDF peer reads it),
+that the harness runs armctl and each installed peer on a handful of targets,
+and that ``--random K --start both`` gives random-arm cells from both starts.
 """
 
 from __future__ import annotations
@@ -12,6 +14,7 @@ import importlib.util
 import json
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -24,6 +27,9 @@ from benchmarks.urdf_export import export_urdf, max_fk_mismatch, urdf_fk
 N_TARGETS = 20
 #: A budget no machine misses, so these tests never depend on speed.
 GENEROUS_BUDGET_S = 60.0
+#: Random arms of the URDF checks: 0 and 1 have slides on axes off the body's own (1 two of them),
+#: 7 a ``home`` keyframe clipped into the limits (zero lies outside two of its ranges).
+RANDOM_SEEDS = (0, 1, 7)
 
 
 def _project_problem(name: str = "so101"):
@@ -139,6 +145,51 @@ def test_urdf_export_of_external_arms(shared_arms):
         assert max_fk_mismatch(problem.chain, urdf, n=10) < 1e-12, label
 
 
+def test_urdf_export_of_random_arms_with_slides_and_arbitrary_axes(tmp_path: Path):
+    kinds = set()
+    for seed in RANDOM_SEEDS:
+        problem = bench.random_problem(seed, tmp_path)
+        m = problem.chain.model
+        for j in problem.chain.joints:
+            aligned = np.isclose(np.max(np.abs(m.jnt_axis[j.id])), 1.0)
+            kinds.add((j.type, "aligned" if aligned else "oblique"))
+        urdf = export_urdf(problem.chain)
+        assert urdf.joint_names == problem.chain.joint_names
+        assert max_fk_mismatch(problem.chain, urdf, n=20, seed=seed) < 1e-12, seed
+    # the seeds cover what the check claims: slides and hinges on oblique axes
+    assert {("slide", "oblique"), ("hinge", "oblique")} <= kinds
+
+
+def _peer_fk(peer: str, solver, q: np.ndarray) -> np.ndarray:
+    """The tip pose X_BE at ``q`` as the peer computes it from the URDF it loaded, shape (4, 4)."""
+    if peer == "trac_ik":
+        import pytracik
+
+        return np.asarray(pytracik.fk(solver._solver, q))
+    if peer == "ikpy":
+        full = solver._full.copy()
+        full[solver._active] = q
+        return np.asarray(solver.chain.forward_kinematics(full))
+    full = solver._q_neutral.copy()
+    full[solver._offsets] = q
+    solver.robot.state.q = full
+    solver.robot.update_kinematics()
+    return np.asarray(solver.robot.get_T_world_frame(solver._tip))
+
+
+@pytest.mark.parametrize("peer", ["trac_ik", "ikpy", "placo"])
+def test_urdf_peers_read_random_arms_as_mujoco_does(peer: str, tmp_path: Path):
+    # slides and oblique axes as TRAC-IK (KDL), ikpy and placo (pinocchio) parse the exported URDF
+    if importlib.util.find_spec({"trac_ik": "pytracik"}.get(peer, peer)) is None:
+        pytest.skip(f"{peer} not installed")
+    for seed in RANDOM_SEEDS:
+        problem = bench.random_problem(seed, tmp_path)
+        solver = peers.make_solver(peer, problem, tmp_path, GENEROUS_BUDGET_S)
+        assert not isinstance(solver, peers.Unavailable), getattr(solver, "reason", "")
+        for q in sample_targets(problem, 10, seed=seed).q:
+            assert np.max(np.abs(_peer_fk(peer, solver, q) - chain_fk(problem.chain, q))) < 1e-9, (seed, q)
+
+
 def test_urdf_export_handles_joint_anchor_and_reference(tmp_path: Path):
     # a hinge off the body origin with a nonzero reference angle, two joints in one body, a slide
     xml = """
@@ -212,6 +263,99 @@ def test_cli_writes_json(tmp_path: Path):
     assert {c["mode"] for c in doc["cells"]} == set(doc["arms"][0]["modes"])
     assert all(c["solver"] == "armctl" and c["attempted"] == 5 for c in doc["cells"])
     assert doc["machine"]["cores"] >= 1
+
+
+def test_random_arms_from_both_starts_are_judged_by_fk(tmp_path: Path, monkeypatch: pytest.MonkeyPatch):
+    """``python benchmarks/ik.py --random 2 --start both --solvers armctl --n 20 --no-batch`` (with a
+    budget no machine misses): a cell per random arm, mode and start; every success the run counts is
+    a configuration inside the limits whose MuJoCo FK is within the tolerance of the target (re-checked
+    here on the solver's answers, the rotation by its angle: each rotation-vector component below the
+    tolerance bounds the angle by sqrt(3) times it); the home cells start from the model's ``home``
+    keyframe (the joint zeros clipped into the limits)."""
+    pytest.importorskip("armctl.controller.ik")
+    from armctl.models.random_arm import random_arm
+
+    seen: list[tuple[str, str, str, np.ndarray, int]] = []  # arm, mode, start, q0, answers judged ok
+    real_run_cell = bench.run_cell
+
+    def recording_run_cell(solver, checker, targets, mode, **kw):
+        # the same solver and checker as the run, with every answer recorded and re-judged by FK
+        start = kw.get("start", "mid")
+        answers: list[np.ndarray | None] = []
+
+        class Recording:
+            name = solver.name
+
+            def unsupported(self, m):
+                return solver.unsupported(m)
+
+            def prepare(self, m):
+                solver.prepare(m)
+
+            def solve(self, target, q0):
+                out = solver.solve(target, q0)
+                answers.append(out.q)
+                seen_q0.append(q0.copy())
+                return out
+
+        seen_q0: list[np.ndarray] = []
+        cell = real_run_cell(Recording(), checker, targets, mode, **kw)
+        timed = answers[-cell.attempted:]  # after the warm-up calls
+        problem = checker.problem
+        ok = 0
+        for q, t in zip(timed, targets.targets):
+            if q is None or not problem.chain.within_limits(np.asarray(q), 1e-6):
+                continue
+            X = chain_fk(problem.chain, np.asarray(q))
+            e = np.abs(X[:3, 3] - t.p_BT)
+            ok_angle = True
+            if mode == "pose":
+                R = X[:3, :3].T @ t.R_BT
+                ok_angle = np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)) < 3**0.5 * checker.tolerance
+            elif mode == "axis":
+                a = X[:3, :3] @ problem.axis_E
+                ok_angle = np.arccos(np.clip(a @ t.d_B, -1.0, 1.0)) < checker.tolerance
+            ok += bool(np.all(e < checker.tolerance) and ok_angle)
+        assert all(np.array_equal(q0, seen_q0[0]) for q0 in seen_q0)  # one start per cell
+        seen.append((problem.label, mode, start, seen_q0[0], ok))
+        assert cell.solved <= ok, (problem.label, mode, start, cell.solved, ok)  # no success FK does not confirm
+        return cell
+
+    monkeypatch.setattr(bench, "run_cell", recording_run_cell)
+    out = tmp_path / "r.json"
+    assert bench.main(["--random", "2", "--start", "both", "--solvers", "armctl", "--n", "20", "--no-batch",
+                       "--budget-ms", str(GENEROUS_BUDGET_S * 1e3), "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    arms = {a["label"]: a for a in doc["arms"]}
+    assert set(arms) == {"random_0", "random_1"}
+    cells = {(c["arm"], c["mode"], c["start"]): c for c in doc["cells"]}
+    expected = {(a, m, s) for a in arms for m in arms[a]["modes"] for s in ("mid", "home")}
+    assert set(cells) == expected and len(seen) == len(expected)
+    for arm, mode, start, q0, ok in seen:
+        c = cells[(arm, mode, start)]
+        assert c["solver"] == "armctl" and c["attempted"] == 20 and c["solved"] <= ok
+        model = mujoco.MjModel.from_xml_string(random_arm(int(arm.split("_")[1])))
+        if start == "home":  # the keyframe, every joint at zero clipped into its range
+            assert np.allclose(q0, model.key("home").qpos) and np.allclose(q0, arms[arm]["home"])
+            assert np.allclose(q0, np.clip(0.0, model.jnt_range[:, 0], model.jnt_range[:, 1]))
+        else:
+            assert np.allclose(q0, model.jnt_range.mean(axis=1))
+    # the goals judge each start
+    assert {(g["arm"], g["mode"], g["start"]) for g in doc["goals"]} == expected
+    # armctl reaches (nearly) every target from both starts (reachable by construction)
+    assert all(c["solved"] >= 20 - 2 for c in doc["cells"]), [(k, c["solved"]) for k, c in cells.items()]
+
+
+def test_arm_without_home_keyframe_has_no_home_cells(shared_arms, tmp_path: Path):
+    # the Menagerie SO-101 has no keyframe: its home cells are left out and the run says so
+    pytest.importorskip("armctl.controller.ik")
+    out = tmp_path / "r.json"
+    assert bench.main(["--arm", "so101_menagerie", "--start", "both", "--modes", "position", "--solvers", "armctl",
+                       "--n", "5", "--no-batch", "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    assert {c["start"] for c in doc["cells"]} == {"mid"}
+    assert doc["arms"][0]["home"] is None
+    assert any("so101_menagerie" in s and "no 'home' keyframe" in s for s in doc["skipped"])
 
 
 def test_ball_joint_coordinates_round_trip():
