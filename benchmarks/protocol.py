@@ -4,8 +4,9 @@ Targets are FK of joint configurations sampled uniformly within the joint
 limits with a fixed seed, so every target is reachable. Every solver starts from
 the same configuration, TRAC-IK's two seeds: the middle of the joint ranges
 (start ``mid``) or the model's ``home`` keyframe (start ``home``, clipped into
-the limits; an arm whose model has no such keyframe has no home cells). A solve succeeds when, measured by this module with MuJoCo
-FK (``mj_kinematics``) from the solver's returned configuration:
+the limits; an arm whose model has no such keyframe has no home cells). A solve
+succeeds when, measured by this module with MuJoCo FK (``mj_kinematics``) from
+the solver's returned configuration:
 
 * every component of the error is below the tolerance (default 1e-5):
   ``pose`` = position x, y, z [m] and the rotation vector of ``R_BE · R_BT^T``
