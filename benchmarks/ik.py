@@ -170,50 +170,32 @@ def _pool_solve(indices: Sequence[int]) -> list[np.ndarray | None]:
 
 def run_batch(problem: Problem, targets: TargetSet, mode: Mode, workers: int = 2,
               budget_s: float = BUDGET_S, start: Start = "mid") -> BatchResult | None:
-    """Solve all targets at once with armctl from the ``start`` configuration and measure solves per second.
-
-    Uses ``controller.ik.solve_batch``/``solve_many`` when it exists, else a
-    fork-based process pool of ``workers`` processes, each running the same
-    adapter as the per-target cells. Success is judged as in the cells, without
-    the per-target budget (throughput, not latency).
+    """Solve all targets with armctl's per-target ``solve`` (the cells' adapter, budget included) from the
+    ``start`` configuration in a fork-based pool of ``workers`` processes, and measure solves per second.
+    Success is judged as in the cells. (The vectorised ``ik.solve_many`` has no per-target time budget:
+    benchmarks/ik_many.py measures it beside ``solve``.)
     """
     solver = peers.make_solver("armctl", problem, Path(tempfile.gettempdir()), budget_s)
     if isinstance(solver, peers.Unavailable):
         return None
     solver.prepare(mode)
-    from armctl.controller import ik
-
-    batch_fn = getattr(ik, "solve_batch", None) or getattr(ik, "solve_many", None)
     checker = Checker(problem)
     q0 = problem.start(start)
     if q0 is None:
         return None
-    qs: list[np.ndarray | None] | None = None
-    if batch_fn is not None:
-        calls = [solver.call_args(t) for t in targets.targets]
-        extra = {k: [c[1][k] for c in calls] for k in calls[0][1]}
-        try:
-            t0 = time.perf_counter()
-            results = batch_fn(solver.chain, [c[0] for c in calls], q0, mode=mode, **solver.solve_kwargs, **extra)
-            seconds = time.perf_counter() - t0
-            qs = [np.asarray(r.q) for r in results]
-            method = f"controller.ik.{batch_fn.__name__}"
-        except TypeError:  # a batch call of another shape than guessed here: use the pool
-            qs = None
-    if qs is None:
-        _POOL_STATE.update(solver=solver, targets=targets, q0=q0)
-        n = len(targets.targets)
-        chunk = max(1, n // (workers * 8))
-        chunks = [list(range(i, min(n, i + chunk))) for i in range(0, n, chunk)]
-        ctx = multiprocessing.get_context("fork")
-        with ctx.Pool(workers) as pool:
-            pool.map(_pool_solve, [[0]] * workers)  # first calls (imports, caches) out of the timing
-            t0 = time.perf_counter()
-            parts = pool.map(_pool_solve, chunks)
-            seconds = time.perf_counter() - t0
-        _POOL_STATE.clear()
-        qs = [q for part in parts for q in part]
-        method = f"process pool x{workers}"
+    _POOL_STATE.update(solver=solver, targets=targets, q0=q0)
+    n = len(targets.targets)
+    chunk = max(1, n // (workers * 8))
+    chunks = [list(range(i, min(n, i + chunk))) for i in range(0, n, chunk)]
+    ctx = multiprocessing.get_context("fork")
+    with ctx.Pool(workers) as pool:
+        pool.map(_pool_solve, [[0]] * workers)  # first calls (imports, caches) out of the timing
+        t0 = time.perf_counter()
+        parts = pool.map(_pool_solve, chunks)
+        seconds = time.perf_counter() - t0
+    _POOL_STATE.clear()
+    qs = [q for part in parts for q in part]
+    method = f"process pool x{workers}"
     solved = sum(checker.judge(q, t, mode) == "ok" for q, t in zip(qs, targets.targets))
     return BatchResult(problem.label, mode, method, len(qs), solved, seconds, start)
 
