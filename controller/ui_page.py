@@ -37,6 +37,7 @@ if TYPE_CHECKING:
 
 VIEW_HZ = 30.0  # how often the page's arm follows the bus [Hz]
 TEXT_HZ = 5.0  # how often the numbers on the page are rewritten [Hz]
+IDLE_PLOT_S = 1.0  # between moves, how often the last move's plot is sent again [s]
 # the view the page opens with [m] (the browser test projects the model through it)
 CAMERA_POSITION = (0.12, -0.62, 0.38)
 CAMERA_LOOK_AT = (0.24, 0.0, 0.08)
@@ -381,7 +382,7 @@ def serve(page: Page, bus: Any, arm: "Arm", rate: float, quit: threading.Event, 
     ``scene``: a ``ui_panels.SceneView`` whose objects follow the simulation."""
     from armctl.controller.ui_panels import run_work
 
-    last_text = 0.0
+    last_text = last_plot = 0.0
     follow = _Follow(bus, page.present)
     while not quit.is_set():
         try:
@@ -393,6 +394,11 @@ def serve(page: Page, bus: Any, arm: "Arm", rate: float, quit: threading.Event, 
             if time.monotonic() - last_text > 1.0 / TEXT_HZ:
                 page.show_numbers()
                 last_text = time.monotonic()
+            if page.panels is not None and time.monotonic() - last_plot > IDLE_PLOT_S:
+                # the last move's plot sent again: a chart drawn while its folder was closed, or by a
+                # browser that joined later, gets it (the data is at most ui_panels.PLOT_SECONDS long)
+                page.panels.redraw()
+                last_plot = time.monotonic()
             continue
         page.status.content = f"{what}: planning ..."
         try:

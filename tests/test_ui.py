@@ -240,9 +240,14 @@ def _open_folder(b: Browser, title: str) -> None:
                       f"(e.innerText || '').trim() === '{title}'); const e = all[all.length - 1]; if (e) e.click(); "
                       f"return !!e; }})()"), f"no {title} folder"
     time.sleep(0.5)
+    _scroll_to(b, title)
+    time.sleep(0.5)
+
+
+def _scroll_to(b: Browser, title: str) -> None:
+    """Scroll the side panel to the folder ``title``."""
     b.evaluate(f"(() => {{ const all = [...document.querySelectorAll('div')].filter(e => "
                f"(e.innerText || '').trim().startsWith('{title}')); all[all.length - 1].scrollIntoView(); }})()")
-    time.sleep(0.5)
 
 
 def _press(b: Browser, label: str) -> None:
@@ -311,12 +316,23 @@ def test_ui_page_shows_the_arm_and_moves_it_to_a_typed_target(ui_on_bus: tuple[B
 
         # the live plot of that move: the commanded (blue) and measured (red) lines drawn
         _open_folder(b, "Plot")
+        lines = (((0x1F, 0x77, 0xB4), "commanded"), ((0xD6, 0x27, 0x28), "measured"))
+
+        def line_pixels(shot: bytes) -> dict[str, int]:
+            plot = _png(shot).astype(int)
+            return {name: int(np.all(np.abs(plot - np.array(rgb)) < 40, axis=-1).sum()) for rgb, name in lines}
+
+        # the chart draws the move's history once the folder is open (a frame or two later on a loaded
+        # machine): up to 20 s for both lines, then judged
         shot = _steady_screenshot(b)
+        end = time.monotonic() + 20.0
+        while min(line_pixels(shot).values()) <= 150 and time.monotonic() < end:
+            _scroll_to(b, "Plot")
+            time.sleep(1.0)
+            shot = b.screenshot()
         _keep(f"ui-plot-{arm}.png", shot)
-        plot = _png(shot)
-        for rgb, name in (((0x1F, 0x77, 0xB4), "commanded"), ((0xD6, 0x27, 0x28), "measured")):
-            near = np.all(np.abs(plot.astype(int) - np.array(rgb)) < 40, axis=-1)
-            assert near.sum() > 150, f"the plot's {name} line is not on the page ({near.sum()} pixels of its colour)"
+        for name, count in line_pixels(shot).items():
+            assert count > 150, f"the plot's {name} line is not on the page ({count} pixels of its colour)"
 
         # the gripper panel: Close, as `armctl grip close` (closed on nothing: the jaws meet)
         _open_folder(b, "Gripper")
