@@ -60,14 +60,15 @@ def pytest_addoption(parser: pytest.Parser) -> None:
 
 
 # Tests whose verdict rests on time (deadlines in ms, smooth stops, signals mid-move, latencies, the
-# loop's grid, bus time-outs under injected faults): marked ``serial``. README's test command runs the
+# loop's grid, bus time-outs under injected faults, the SDKs' own short packet time-outs against the
+# virtual bus in test_bus_dynamixel / test_bus_feetech): marked ``serial``. README's test command runs the
 # rest on two workers (pytest-xdist) and these afterwards, one at a time, so no other test's processes
 # compete with theirs for the two cores.
 SERIAL_MODULES = frozenset({
-    "test_bus_benchmark_smoke", "test_bus_wire", "test_drivers", "test_faults_bus", "test_faults_cli",
-    "test_faults_confirm", "test_follow", "test_invariants", "test_jog", "test_loop", "test_program_arms",
-    "test_recovery_cli", "test_session", "test_sim_bus_cli", "test_teleop", "test_ui", "test_usb_latency",
-    "test_watchdog",
+    "test_bus_benchmark_smoke", "test_bus_dynamixel", "test_bus_feetech", "test_bus_wire", "test_drivers",
+    "test_faults_bus", "test_faults_cli", "test_faults_confirm", "test_follow", "test_invariants", "test_jog",
+    "test_loop", "test_program_arms", "test_recovery_cli", "test_session", "test_sim_bus_cli", "test_teleop",
+    "test_ui", "test_usb_latency", "test_watchdog",
 })
 
 
