@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     rows = []
     for name, (chain, tool) in arms().items():
-        for mode in ("position", "axis", "pose") if chain.n >= 6 else ("position", "axis"):
+        for mode in ("position", "axis", "pose"):  # targets are FK of sampled q: a 5-joint arm's poses too
             row = {"arm": name, "dof": chain.n, **cell(chain, tool, mode, args.n, min(args.n_one, args.n), args.repeat)}
             rows.append(row)
             print(f"{name} {mode}: solve_many {row['many_per_s']:,.0f}/s at {row['many_rate']:.2%}, solve "
