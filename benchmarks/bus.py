@@ -67,6 +67,7 @@ from armctl.drivers.tables import Reg  # noqa: E402
 from armctl.sim.wire import MEAN_ANSWER_S  # noqa: E402
 from benchmarks.bus_report import format_report, to_json, verdict  # noqa: E402
 from armctl.sim.launch import BusHandle, start_bus  # noqa: E402
+from armctl.sim.protocol_dxl import crc16  # noqa: E402
 
 Vendor = Literal["dynamixel", "feetech"]
 ARMS: dict[str, str] = {"dynamixel": "koch", "feetech": "so101"}  # vendor -> the arm benchmarked
@@ -402,15 +403,17 @@ class DynamixelTickStamp:
 
     The Dynamixel driver refuses state made before it was asked for, or older than the last it used (a
     late reply to an earlier request): a recording played back unchanged reads as stale, and the drive
-    would stop on it."""
+    would stop on it. The stamped reply is kept for the millisecond it is valid in (the tick's unit), so
+    the memory cells, which time the client, pay the CRCs at most once a millisecond."""
 
     def __init__(self) -> None:
         self.recorded_at = time.monotonic()
+        self._last: tuple[int, bytes, bytes] | None = None  # (elapsed ms, recorded reply, stamped reply)
 
     def __call__(self, reply: bytes) -> bytes:
-        from armctl.sim.protocol_dxl import crc16
-
         elapsed = int((time.monotonic() - self.recorded_at) * 1000.0)
+        if self._last is not None and self._last[0] == elapsed and self._last[1] == reply:
+            return self._last[2]
         out = bytearray(reply)
         at = 0
         while at + 11 <= len(out) and out[at:at + 4] == b"\xff\xff\xfd\x00":
@@ -419,7 +422,8 @@ class DynamixelTickStamp:
             out[at + 9:at + 11] = tick.to_bytes(2, "little")
             out[end - 2:end] = crc16(out[at:end - 2]).to_bytes(2, "little")
             at = end
-        return bytes(out)
+        self._last = (elapsed, reply, bytes(out))
+        return self._last[2]
 
 
 class MemoryPort:

@@ -236,12 +236,12 @@ class Arm:
         elif budget is not None:
             common.update(solutions=1, timeout=budget / (2 * len(tries)), seed=rng if rng is not None else 0)
         margin = _LIMIT_MARGIN * np.where(np.isfinite(upper - lower), upper - lower, 0.0)
-        plan = [(limits, t) for limits in ((lower + margin, upper - margin), (lower, upper)) for t in tries]
+        attempts = [(limits, t) for limits in ((lower + margin, upper - margin), (lower, upper)) for t in tries]
         res: ik.IKResult | None = None
-        for k, (limits, (mode, goal, axis)) in enumerate(plan):
+        for k, (limits, (mode, goal, axis)) in enumerate(attempts):
             # a move's search gives up early on all but the last try (whose closest configuration
             # says how far out an unreachable target is)
-            first = _IK_FIRST_TIMEOUT if not warm and budget is None and k < len(plan) - 1 else None
+            first = _IK_FIRST_TIMEOUT if not warm and budget is None and k < len(attempts) - 1 else None
             res = self.solver.solve(goal, q0, mode=mode, axis=axis, limits=limits, first_timeout=first,
                                     **common)  # type: ignore[arg-type]
             if res.success:

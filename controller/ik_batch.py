@@ -210,11 +210,10 @@ def solve_batch(chain: Chain, kernel: Kernel, table: seeds.Table, max_step: NDAr
         q_out[a:b] = out[0]
         for r, v in zip(results, out[1:-1]):
             r[a:b] = v
-        for i in out[-1]:  # the chunk's tail, target by target
+        for i in out[-1]:  # the chunk's tail, target by target: solve's answer (a miss polished to its closest)
             g = a + int(i)
-            q, ok, pe, re, its, rs = finish(g, max(0, max_restarts - int(results[4][g])))  # type: ignore[misc]
-            if ok or pe + re < results[1][g] + results[2][g]:  # a solution, or a closer miss
-                q_out[g], results[0][g], results[1][g], results[2][g] = q, ok, pe, re
+            q_out[g], results[0][g], results[1][g], results[2][g], its, rs = finish(
+                g, max(0, max_restarts - int(results[4][g])))  # type: ignore[misc]
             results[3][g] += its
             results[4][g] += rs
     return BatchResult(q_out, *results)  # type: ignore[arg-type]
