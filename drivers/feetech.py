@@ -34,7 +34,10 @@ SCS0009 answers no instruction 0x82), so they are read one by one.
 
 Late replies: a Feetech reply carries no time stamp, only its id and its data
 length; the serial layer's watch for late replies (drivers/transactions.py)
-marks a servo that answered twice as suspect.
+marks a servo that answered twice as suspect. A state read that a servo left
+unanswered is owed for ``suspect_s``, and no state read asks that length again
+while it is (``FeetechBus._state_span``): a late reply can only come with a
+length no read is waiting for, and is skipped.
 
 Duplicate ids: a broadcast ping lists every status packet; the same id twice,
 or an id whose only replies are corrupt, is reported in the HandshakeError.
@@ -48,7 +51,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Mapping, Sequence
-from typing import Literal, Unpack
+from typing import Any, Literal, Unpack
 
 import scservo_sdk as scs
 
@@ -60,9 +63,12 @@ from armctl.drivers.serialbus import SerialOptions, SerialServoBus
 from armctl.drivers.serialport import open_port_handler
 from armctl.drivers.tables import Reg, ServoModel, decode, field_of
 
-# State reads while a late reply may come cycle through this many longer lengths (the STS table has the
-# registers: Moving at 66, Present Current at 69; Feetech STS3215 memory table).
-STALE_LENGTHS = 3
+# A Feetech reply carries no time stamp: its length is the one thing it says about the request it answers.
+# So a state read never asks for a length that an unanswered earlier request to one of its servos had, for
+# as long as that reply may still come (``suspect_s``): it asks for a span holding the state block, longer
+# at the end by up to STALE_TAIL bytes (Moving at 66, Present Current at 69), then earlier at the front down
+# to Torque Enable (40) (Feetech STS3215 memory table), which gives 19 lengths besides the block's own.
+STALE_TAIL = 3
 # A suspect servo's reply whose position lies behind the last one used, against the velocity that one
 # reported, by more than this [rad] (3 ticks: a reading's noise), within STALE_WINDOW_S of it, is old.
 STALE_BEHIND_RAD = 3 * 2 * math.pi / 4096
@@ -96,7 +102,8 @@ class FeetechBus(SerialServoBus):
         if protocol not in ("sts", "scs"):
             raise ConfigError(f"protocol must be 'sts' or 'scs', got {protocol!r}")
         self.protocol = protocol
-        self._length_turn = 0  # the last of the longer state-read lengths used (``_state_length``)
+        # id -> {length of a state read it left unanswered: monotonic time [s] it was sent} (``_state_span``)
+        self._pending: dict[int, dict[int, float]] = {}
         # id -> (position [rad], velocity [rad/s], monotonic time [s], refused since) of the last reply used
         self._last_used: dict[int, tuple[float, float, float, bool]] = {}
         super().__init__(port, servos, baud=baud, **options)
@@ -174,17 +181,48 @@ class FeetechBus(SerialServoBus):
             fresh[s.id] = rep
         return fresh, error
 
-    def _state_length(self) -> int:
-        """While a servo may still send a reply late (it missed one: ``_suspects``), state reads ask for
-        1..``STALE_LENGTHS`` bytes more than the block, a different count each read: a Feetech reply
-        carries no time stamp, and a late one would pass for the answer to a later request of the same
-        length (the length is the one thing a reply says about the request it answers)."""
-        base = self._state_block[1]
+    def _state_span(self) -> tuple[int, int]:
+        """(start, length) of the next state read: the state block itself, or the shortest span holding it
+        whose length no reply still owed by a servo of the bus has (see STALE_TAIL). Should every length be
+        owed, the one owed the longest; the check on positions (``_fresh_replies``) stays as the backstop."""
+        start, base = self._state_block
+        if self.protocol == "scs":
+            return start, base
         now = time.monotonic()
-        if self.protocol == "scs" or not any(until > now for until in self._suspects.values()):
-            return base
-        self._length_turn = self._length_turn % STALE_LENGTHS + 1
-        return base + self._length_turn
+        owed: dict[int, float] = {}
+        for lengths in self._pending.values():
+            for n, sent in list(lengths.items()):
+                if now - sent > self.suspect_s:
+                    del lengths[n]
+                else:
+                    owed[n] = max(owed.get(n, 0.0), sent)
+        if base not in owed:
+            return start, base
+        front = self.models[0].registers[Reg.TORQUE_ENABLE].address
+        spans = [(start, base + k) for k in range(1, STALE_TAIL + 1)]
+        spans += [(start - k, base + STALE_TAIL + k) for k in range(1, start - front + 1)]
+        for span in spans:
+            if span[1] not in owed:
+                return span
+        return min(spans, key=lambda span: owed[span[1]])
+
+    def _note_answers(self, expect: Mapping[int, int], got: Mapping[int, Reply]) -> None:
+        super()._note_answers(expect, got)
+        now = time.monotonic()
+        for i, n in expect.items():
+            if i not in got:
+                self._pending.setdefault(i, {})[n] = now
+
+    def _late_seen(self, servo_id: int, n_params: int) -> None:
+        self._pending.get(servo_id, {}).pop(n_params, None)
+
+    def _discard_input(self, ser: Any) -> None:
+        """The bytes that came in are read, not only flushed: every late reply in them is one less owed."""
+        waiting = ser.in_waiting
+        if waiting:
+            for sid, n in self._wire.status_frames(ser.read(waiting)):
+                self._late_seen(sid, n)
+        ser.reset_input_buffer()
 
     def _sample(self, budget: float) -> Sample:
         # SCS: the per-servo reads of _read_state, all or nothing (the interface's default), not partial sync reads
@@ -195,6 +233,7 @@ class FeetechBus(SerialServoBus):
     # ----------------------------------------------------------- packet layer
     def _open_port(self) -> None:
         self._last_used.clear()
+        self._pending.clear()
         port = open_port_handler(scs.PortHandler, self.port, self.baud)
         self._wire = FeetechPackets(port, FeetechPackets.packet_handler(big_endian=self.protocol == "scs"))
 

@@ -268,6 +268,22 @@ class FeetechPackets(PacketLayer):
     def _frame_end(self, buf: bytes, j: int) -> int | None:
         return None if j + 6 > len(buf) else j + 6  # a ping status packet has no parameters
 
+    def status_frames(self, buf: bytes) -> list[tuple[int, int]]:
+        """(id, number of data bytes) of every status packet in a byte stream that passes its checksum
+        (``FF FF | ID | LEN | ERR | PARAMS | CHK``, LEN = data bytes + 2)."""
+        out: list[tuple[int, int]] = []
+        i = 0
+        while (j := buf.find(self.header, i)) >= 0:
+            if j + 4 > len(buf):
+                break
+            end = j + 4 + buf[j + 3]
+            if buf[j + 3] >= 2 and end <= len(buf) and (~sum(buf[j + 2 : end - 1]) & 0xFF) == buf[end - 1]:
+                out.append((buf[j + 2], buf[j + 3] - 2))
+                i = end
+            else:
+                i = j + 1
+        return out
+
     def _ping_reply(self, frame: bytes) -> tuple[bool, tuple[int, bytes] | None]:
         valid = frame[3] == 2 and (~sum(frame[2:5]) & 0xFF) == frame[5] and frame[2] < BROADCAST_ID
         return valid, ((frame[2], b"") if valid else None)

@@ -167,20 +167,21 @@ class SerialServoBus(SerialTransactions):
                 self._deadline = now + max(first, self._reply_floor_s())
                 passes += 1
                 self.stats.transactions += 1
-                length = self._state_length()
+                span, length = self._state_span()
                 try:
                     with self._io("present position"):
-                        self._sync_read_tx(start, length, ids)
+                        self._sync_read_tx(span, length, ids)
                         replies, failed = self._collect_partial(
                             {i: length for i in ids},
                             "present position",
-                            newer=lambda a, b: self._newer(a, b, start),
+                            newer=lambda a, b, s=span: self._newer(a, b, s),
                         )
                 except PortError:
                     raise
                 except CommError as e:  # the request itself failed
                     replies, failed = {}, e
-                replies, stale = self._fresh_replies(replies, start)
+                replies, stale = self._fresh_replies(replies, span)
+                replies = self._to_block(replies, span)
                 self._note_pass_time(time.monotonic() - self._sent_at, len(replies), len(ids))
                 got.update(replies)
                 error = error or failed or stale

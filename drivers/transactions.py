@@ -109,9 +109,17 @@ class SerialTransactions(ServoBus):
         ser = getattr(self._port, "ser", None)
         if ser is None or not ser.in_waiting:  # an OS error here is the port's failure (``_io``)
             return
-        ser.reset_input_buffer()
+        self._discard_input(ser)
         if gave_up is not None:
             self._pass_s = min(MAX_REPLY_WAIT_S, max(1.5 * self._pass_s, 1.25 * gave_up))
+
+    def _discard_input(self, ser: Any) -> None:
+        """Throw away the bytes that came in (late replies to requests given up on)."""
+        ser.reset_input_buffer()
+
+    def _late_seen(self, servo_id: int, n_params: int) -> None:
+        """A reply from ``servo_id`` with ``n_params`` data bytes came where it answers no request being
+        read: a late answer to an earlier one (Feetech keeps count: ``FeetechBus._state_span``)."""
 
     def _sync_write_tx(self, start: int, length: int, data: Mapping[int, bytes]) -> None:
         writer = self._writers.get((start, length))
@@ -154,7 +162,7 @@ class SerialTransactions(ServoBus):
             return
         try:
             time.sleep(max(self.settle_s, self._latency_s + 0.002))  # what an adapter still holds comes, then goes
-            self._port.ser.reset_input_buffer()
+            self._discard_input(self._port.ser)
         except (OSError, termios.error, serial.SerialException):
             pass
 
@@ -257,6 +265,7 @@ class SerialTransactions(ServoBus):
             if reply.id not in expect:
                 continue  # an answer to someone else's request: not ours to use
             if len(reply.params) != expect[reply.id]:
+                self._late_seen(reply.id, len(reply.params))
                 error = error or CommError(
                     f"servo {reply.id} sent {len(reply.params)} data bytes, expected {expect[reply.id]}",
                     servo_id=reply.id,
@@ -303,9 +312,15 @@ class SerialTransactions(ServoBus):
         any was refused."""
         return dict(replies), None
 
-    def _state_length(self) -> int:
-        """How many bytes the next state read asks from the state block's start (at least its length)."""
-        return self._state_block[1]
+    def _state_span(self) -> tuple[int, int]:
+        """(start address, length) the next state read asks: the state block, or a span that holds it."""
+        return self._state_block
+
+    def _to_block(self, replies: Mapping[int, Reply], start: int) -> dict[int, Reply]:
+        """State replies of a span read from ``start`` with the bytes before the state block cut off, so that
+        they decode from the block's start like any other."""
+        cut = self._state_block[0] - start
+        return {i: r if cut == 0 else Reply(r.id, r.error, r.params[cut:]) for i, r in replies.items()}
 
     def _newer(self, a: Reply, b: Reply, start: int) -> Reply | None:
         """Of two state replies from one servo, the newer, where the state block tells (else None)."""
@@ -357,6 +372,7 @@ class SerialTransactions(ServoBus):
                 register=register,
             )
         if len(reply.params) != expect[reply.id]:
+            self._late_seen(reply.id, len(reply.params))
             raise CommError(
                 f"servo {reply.id} sent {len(reply.params)} data bytes, expected {expect[reply.id]}",
                 servo_id=reply.id,
@@ -387,6 +403,8 @@ class SerialTransactions(ServoBus):
                 packet, ok = self._wire.rx_packet()
                 if ok:
                     reply = self._wire.parse(packet)
+                    if reply.id in expect and len(reply.params) != expect[reply.id]:
+                        self._late_seen(reply.id, len(reply.params))
                     if reply.id in got and newer is not None and len(reply.params) == expect[reply.id]:
                         keep = newer(got[reply.id], reply)
                         if keep is not None:
@@ -441,12 +459,13 @@ class SerialTransactions(ServoBus):
 
         def once() -> dict[int, Reply]:
             ids = [i for i in self.ids if i not in got]
-            n = self._state_length() if state else length
+            s, n = self._state_span() if state else (start, length)
             with self._io(name):
-                self._sync_read_tx(start, n, ids)
+                self._sync_read_tx(s, n, ids)
                 replies, error = self._collect_partial({i: n for i in ids}, name)
                 if state:
-                    replies, stale = self._fresh_replies(replies, start)
+                    replies, stale = self._fresh_replies(replies, s)
+                    replies = self._to_block(replies, s)
                     self._note_pass_time(time.monotonic() - self._sent_at, len(replies), len(ids))
                     error = error or stale
                 got.update(replies)

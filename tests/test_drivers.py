@@ -409,13 +409,15 @@ def test_dynamixel_never_hands_on_a_late_reply_when_the_fresh_ones_are_lost() ->
             assert stale == [], f"{len(stale)} of {handed} fresh-looking samples handed on old positions: {stale}"
 
 
-def test_feetech_never_hands_on_a_late_reply_when_the_fresh_one_is_late_too() -> None:
+@pytest.mark.parametrize("speed", [0.5, 0.06])
+def test_feetech_never_hands_on_a_late_reply_when_the_fresh_one_is_late_too(speed: float) -> None:
     """A reply 60 ms late, then a fresh one delayed 6 ms (issue 12, section 5): a Feetech reply has no
-    time stamp, so while a servo may still answer late the driver asks for a different length each read,
-    and refuses a reply whose position lies behind the last one used against that one's velocity."""
+    time stamp, so no state read asks for a length an unanswered earlier one had while its reply may still
+    come. At 0.06 rad/s the check on positions against the velocity is off (under MOVING_RAD_S): the
+    lengths alone keep old positions out."""
     with start_bus("so101", factory_zeros="random", seed=SEED, real_time_factor=SPEED) as handle:
         rig = serial_rig("feetech", handle)
-        with rig.make(max_velocity=[0.5] * 6) as bus:
+        with rig.make(max_velocity=[speed] * 6) as bus:
             bus.torque(True)
             goal = np.clip(bus.read_positions(), bus.lower, bus.upper)
             goal[2] = bus.upper[2] - 0.05 if goal[2] < 0 else bus.lower[2] + 0.05
@@ -627,6 +629,17 @@ def test_broadcast_ping_scan_counts_a_cut_frame_and_reads_on_past_a_garbled_leng
     assert [sid for sid, _ in frames] == [2, 3] and corrupt == 1
     frames, corrupt = packets.ping_frames(ping[0] + ping[1][:-2])
     assert [sid for sid, _ in frames] == [1] and corrupt == 1
+
+
+def test_feetech_leftover_replies_are_counted_by_id_and_length_past_garbage_and_a_bad_checksum() -> None:
+    """The bytes a Feetech read throws away are read for the late replies in them (each is one reply the
+    driver no longer waits for: ``FeetechBus._state_span``); the frames come from the emulator's encoder."""
+    packets = FeetechPackets(None, scservo_sdk.PacketHandler(0))
+    late = [protocol_feetech.status(3, 0, bytes(range(11))), protocol_feetech.status(5, 0x20, bytes(13))]
+    broken = bytearray(protocol_feetech.status(4, 0, bytes(12)))
+    broken[-1] ^= 0xFF
+    stream = b"\x00\xff" + late[0] + bytes(broken) + late[1] + late[0][:7]
+    assert packets.status_frames(stream) == [(3, 11), (5, 13)]
 
 
 # ---------------------------------------------------------------- SDK quirks on a bare pty
