@@ -192,7 +192,14 @@ class FakePort:
         self.quiet = 0
         self.ser = self
 
-    # serial side (the drivers' drain)
+    # serial side (the drivers' drain: pyserial's in_waiting, read and reset_input_buffer)
+    @property
+    def in_waiting(self) -> int:
+        return self.getBytesAvailable()
+
+    def read(self, size: int) -> bytes:
+        return bytes(self.readPort(size))
+
     def reset_input_buffer(self) -> None:
         self.chunks.clear()
 
