@@ -40,6 +40,12 @@ class DynamixelRules(VendorRules):
     profile_velocity_reg = Reg.PROFILE_VELOCITY
     profile_acceleration_reg = Reg.PROFILE_ACCELERATION
 
+    def persists(self) -> bool:
+        # ROBOTIS e-Manual, X-series Control Table ("EEPROM Area"; XL330-M288, XL430-W250): data in the
+        # EEPROM area is kept once set, even when the power is turned off; the RAM area starts at its
+        # initial values at every power-on. No flag decides it (unlike Feetech's Lock).
+        return True
+
     def __init__(self, servo: ServoState) -> None:
         super().__init__(servo)
         self._specs = servo.table.registers

@@ -139,6 +139,22 @@ def test_read_only_and_torque_on_eeprom_writes_answer_access_error(dxl):
     assert ok(ph.write1ByteTxRx, port, 2, ADDR_OPERATING_MODE, 2) == 0x04  # no mode 2: data range
 
 
+def test_an_eeprom_write_survives_a_power_cycle_and_ram_comes_back_at_its_defaults(koch, dxl):
+    """ROBOTIS e-Manual (X-series Control Table): the EEPROM area keeps what was written through a power
+    cycle, the RAM area starts at its initial values."""
+    port, ph = dxl
+    sid = 4
+    ok(ph.write4ByteTxRx, port, sid, ADDR_MAX_LIMIT, 3000)  # EEPROM (torque is off)
+    ok(ph.write1ByteTxRx, port, sid, ADDR_LED, 1)  # RAM
+    assert rx(ph.read4ByteTxRx, port, sid, ADDR_MAX_LIMIT)[0] == 3000
+    koch.power_cycle([sid])
+    try:
+        assert rx(ph.read4ByteTxRx, port, sid, ADDR_MAX_LIMIT)[0] == 3000
+        assert rx(ph.read1ByteTxRx, port, sid, ADDR_LED)[0] == 0
+    finally:
+        ok(ph.write4ByteTxRx, port, sid, ADDR_MAX_LIMIT, 4095)
+
+
 def test_goal_outside_the_position_limits_is_refused_and_logged(koch, dxl):
     port, ph = dxl
     sid = 4
