@@ -137,9 +137,8 @@ def test_setup_servo_gives_a_new_servo_its_id_and_baud(arm: str, joint: str, bau
         assert f"as id {new_id} at {baud} baud" in r.stdout
         found = scan(bus.port, tmp_path, "--vendor", VENDOR[arm])
         assert [(s["id"], s["baud"]) for s in found] == [(new_id, baud)]
-        if arm == "so101":  # written with Lock = 0: kept over a power cycle
-            bus.power_cycle()
-            assert [(s["id"], s["baud"]) for s in scan(bus.port, tmp_path, "--vendor", "feetech")] == [(new_id, baud)]
+        bus.power_cycle()  # kept over a power cycle: Dynamixel EEPROM always, Feetech as written with Lock = 0
+        assert [(s["id"], s["baud"]) for s in scan(bus.port, tmp_path, "--vendor", VENDOR[arm])] == [(new_id, baud)]
 
 
 def test_setup_servo_refuses_when_several_servos_answer(tmp_path: Path) -> None:
