@@ -18,7 +18,15 @@ import os
 import sys
 from collections.abc import Callable, Sequence
 
-from armctl.controller import (
+# One BLAS thread for the armctl command (set before numpy loads OpenBLAS, where it runs first): its
+# products are small, and a second BLAS thread only spins against the physics or another process on a
+# 2-core machine (solve_many with the other core busy: 30,000 against 50,000 UR5e position solves/s, and
+# a third more CPU when the machine is quiet, for the same rate; benchmarks/README.md). A value the
+# user set is kept.
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+from armctl.controller import (  # noqa: E402 (after the thread setting)
     cli_calibrate,
     cli_common,
     cli_follow,
@@ -44,12 +52,13 @@ from armctl.models.errors import (
     ServoFault,
 )
 from armctl.drivers.provision import ProvisionError
-from armctl.sim.bus import main as sim_bus_main
 
 
 def sim_bus(argv: Sequence[str]) -> int:
     """``armctl sim-bus ...``: every argument goes to the virtual bus as it is (its own --help too),
     parsed with armctl's one-line errors."""
+    from armctl.sim.bus import main as sim_bus_main  # here: the other commands need none of the bus
+
     return sim_bus_main(list(argv), prog="armctl sim-bus", parser_class=cli_common.Parser)
 
 

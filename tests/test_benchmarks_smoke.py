@@ -374,3 +374,19 @@ def test_ball_joint_coordinates_round_trip():
     assert checker.judge(outside, targets.targets[0], "pose") == "limits"
     with pytest.raises(ValueError, match="ball joint"):
         export_urdf(chain)
+
+
+def test_startup_benchmark_times_the_console_script_and_the_first_goal_on_the_wire(tmp_path: Path, capsys):
+    """benchmarks/startup.py runs the installed armctl (ik, move in simulation, move over armctl sim-bus)
+    and reports each cell; the bus cell's time comes from the bus's goal log, so a move that wrote no goal
+    would fail it."""
+    from benchmarks import startup
+
+    out = tmp_path / "startup.json"
+    assert startup.main(["--runs", "1", "--arms", "so101", "--json", str(out)]) == 0
+    doc = json.loads(out.read_text())
+    cells = doc["results"]["so101"]
+    assert set(cells) == {"ik", "move", "move_bus"}
+    assert all(0.05 < c["median_s"] < 30.0 and c["runs"] == 1 for c in cells.values()), cells
+    printed = capsys.readouterr().out
+    assert "armctl move --port: to first goal" in printed and "goal <= 0.5 s" in printed
