@@ -4,9 +4,9 @@ Each run is a new process of the installed ``armctl`` console script (``benchmar
 outside the repository, an empty config), timed from before it is spawned to its exit:
 
 - ``armctl ik --arm A X Y Z``: start, load the arm, solve, check and print (the whole command);
-- ``armctl move --arm A X Y Z --json`` in simulation: the wall time less the move's own ``duration``
-  (the control loop, from its first goal to its end): the start-up to the first goal plus the exit,
-  an upper bound on the time to the first goal;
+- ``armctl move --arm A X Y Z --json`` in simulation: the time to its printed report less the move's
+  own ``duration`` (the control loop, from its first goal to its end): the start-up to the first goal
+  plus the report's making, an upper bound on the time to the first goal;
 - ``armctl move --arm A X Y Z --port P`` over ``armctl sim-bus`` (started once per arm, its servos at
   the nominal assembly): from the spawn to the first Goal Position write on the wire, by the bus's
   goal log (its host clock), handshake and planning included, as on a real bus. The moves alternate
@@ -37,7 +37,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from armctl.sim.launch import BusHandle, start_bus  # noqa: E402
-from benchmarks.armctl_cli import run_armctl  # noqa: E402
+from benchmarks.armctl_cli import popen_armctl, run_armctl  # noqa: E402
 from benchmarks.bus import machine_info  # noqa: E402
 
 GOAL_S = 0.5
@@ -57,14 +57,22 @@ def time_ik(arm: str, config: Path) -> float:
 
 
 def time_move(arm: str, config: Path) -> float:
-    """Seconds of ``armctl move`` (simulation) outside its control loop: start-up to the first goal plus
-    the exit."""
+    """Seconds of ``armctl move`` (simulation) up to its printed report, less the control loop's own
+    duration: the start-up to the first goal plus the time from the loop's end to the report."""
     t0 = time.perf_counter()
-    r = run_armctl("move", "--arm", arm, *TARGET, "--json", config=config)
-    wall = time.perf_counter() - t0
-    if r.returncode != 0:
-        raise RuntimeError(f"armctl move --arm {arm} failed ({r.returncode}): {r.stderr.strip()}")
-    return wall - float(json.loads(r.stdout)["duration"])
+    proc = popen_armctl("move", "--arm", arm, *TARGET, "--json", config=config)
+    text, report, at = "", None, 0.0
+    for line in proc.stdout:
+        text += line
+        try:
+            report, at = json.loads(text), time.perf_counter()
+            break
+        except json.JSONDecodeError:
+            continue
+    _, err = proc.communicate(timeout=60)
+    if proc.returncode != 0 or report is None:
+        raise RuntimeError(f"armctl move --arm {arm} failed ({proc.returncode}): {err.strip()}")
+    return at - t0 - float(report["duration"])
 
 
 class BusMoves:
@@ -119,7 +127,7 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(f"{'arm':6}  {'command':34}  {'median':>8}  {'p90':>8}  {'min':>8}  {'max':>8}  goal <= {GOAL_S} s")
     what = {"ik": f"armctl ik {' '.join(TARGET)} (whole command)",
-            "move": "armctl move: wall - loop duration",
+            "move": "armctl move: report - loop duration",
             "move_bus": "armctl move --port: to first goal"}
     for arm, cells in results.items():
         for key, c in cells.items():
