@@ -275,16 +275,23 @@ class Arm:
     open_bus = buses.open_bus
 
     # --------------------------------------------------------------- moves
-    def plan(self, target: Target, q_present: ArrayLike, *, linear: bool = False, speed: float = 1.0) -> Plan:
+    def plan(self, target: Target, q_present: ArrayLike, *, linear: bool = False, speed: float = 1.0,
+             solved: Plan | None = None) -> Plan:
         """IK, safety checks and the trajectory from the present pose; nothing moves.
+
+        solved: a plan for the same target whose IK answer is kept (no IK): only the goal's other
+        joints, the checks and the trajectory are made again, from ``q_present``.
 
         Raises UnreachableError (with the closest reachable distance),
         RefusedError (collision / holding torque) or cartesian.PathError.
         """
         q_present = np.asarray(q_present, dtype=float)
-        result, mode = self.solve(target, self.chain_q(q_present))
-        if not result.success:
-            raise self.unreachable(target, result, mode, self.chain_q(q_present))
+        if solved is None:
+            result, mode = self.solve(target, self.chain_q(q_present))
+            if not result.success:
+                raise self.unreachable(target, result, mode, self.chain_q(q_present))
+        else:
+            result, mode = solved.result, solved.mode
         goal = np.clip(self.bus_q(result.q, q_present), self.lower, self.upper)
         self._check_goal(goal)
         if linear:
@@ -293,6 +300,20 @@ class Arm:
             traj = trajectory.plan_joint_move(q_present, goal, self.limits, speed=speed)
         self._check_path(traj, q_present)
         return Plan(result, mode, np.asarray(traj.goal), traj)
+
+    def planner(self, target: Target, *, linear: bool = False, speed: float = 1.0) -> Callable[[ArrayLike], Plan]:
+        """``plan(target, q)`` for one move (``execute.plan_and_execute``): when it is called again, from
+        where torque on holds the arm after it sagged, it keeps the first call's IK answer (the target
+        has not changed) and makes only the checks and the path again."""
+        first: list[Plan] = []
+
+        def plan(q_present: ArrayLike) -> Plan:
+            made = self.plan(target, q_present, linear=linear, speed=speed, solved=first[0] if first else None)
+            if not first:
+                first.append(made)
+            return made
+
+        return plan
 
     def plan_joints(self, goal: ArrayLike, q_present: ArrayLike, *, speed: float = 1.0) -> trajectory.JointTrajectory:
         """A joint-space move to ``goal`` (bus order, shape (n,) [rad or m]) with ``plan``'s checks

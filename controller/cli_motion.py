@@ -128,7 +128,7 @@ def cmd_move(args: argparse.Namespace, out: cli_common.Out) -> int:
     with cli_common.open_bus(arm, args.port, out, real_time_factor=args.real_time_factor) as bus:
         q0 = bus.read_state().positions
         cli_common.refuse_uncalibrated(arm, bus, q0)
-        ran = plan_and_execute(arm, bus, lambda q: arm.plan(target, q, linear=args.linear, speed=speed),
+        ran = plan_and_execute(arm, bus, arm.planner(target, linear=args.linear, speed=speed),
                                rate_hz=rate, start=q0, before_stream=starting, on_cycle=on_cycle,
                                stop_event=cli_common.stop_event())
         out.end_progress()

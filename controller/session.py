@@ -179,7 +179,7 @@ class Session:
         self.arm.require_driven_chain()
         check_speed(speed)
 
-        return self._run(lambda q: self.arm.plan(target, q, linear=linear, speed=speed), target.position,
+        return self._run(self.arm.planner(target, linear=linear, speed=speed), target.position,
                          f"target {_fmt(target.position)} m")
 
     def move_relative(self, offset: ArrayLike, *, tool: bool = False, linear: bool = False, speed: float = 1.0) -> MoveResult:

@@ -429,3 +429,30 @@ def test_rotation_error_log_map_near_zero_and_pi() -> None:
             assert min(np.linalg.norm(w - angle * axis), np.linalg.norm(w + angle * axis)) < 1e-6
             if angle < math.pi - 1e-6:
                 np.testing.assert_allclose(w, angle * axis, atol=1e-6)
+
+
+def test_a_move_planned_again_after_the_arm_sagged_keeps_its_ik_answer_and_starts_where_the_arm_is(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``Arm.planner``: ``plan_and_execute`` plans again when the arm moved as torque went on; the target
+    is the same, so the second plan keeps the first's IK answer (no second search) and only the path is
+    made again, from the new pose, with the checks."""
+    from armctl.controller.arm import Arm
+    from armctl.controller.target import Target
+
+    config = tmp_path / "empty.toml"
+    config.write_text("")
+    arm = Arm.load("koch", config)
+    searches = []
+    solve_once = arm.solve
+    monkeypatch.setattr(arm, "solve", lambda *a, **k: searches.append(1) or solve_once(*a, **k))
+    plan = arm.planner(Target.parse([0.2, 0.0, 0.1]))
+    q0 = np.clip(np.zeros(len(arm.joint_names)), arm.lower, arm.upper)
+    first = plan(q0)
+    sagged = q0.copy()
+    sagged[1] -= 0.1  # the shoulder dropped while torque went on
+    again = plan(sagged)
+    assert len(searches) == 1
+    assert np.allclose(again.result.q, first.result.q) and again.mode == first.mode
+    assert np.allclose(again.trajectory.sample(0.0), sagged) and np.allclose(again.goal, first.goal)
+    assert np.allclose(first.trajectory.sample(0.0), q0)
