@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
-import json
 import math
 import os
 import platform
@@ -57,6 +56,7 @@ if str(REPO) not in sys.path:  # run as a script: this checkout's benchmarks pac
 import numpy as np  # noqa: E402
 import serial  # noqa: E402
 
+from benchmarks.jsonfile import write_json  # noqa: E402
 from armctl.controller.config import load_arm  # noqa: E402
 from armctl.controller.loop import run  # noqa: E402
 from armctl.controller.trajectory import JointLimits, JointTrajectory, plan_joint_move  # noqa: E402
@@ -732,7 +732,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     machine["load_average_end"] = list(os.getloadavg())
     print(format_report(machine, results, args.seconds), flush=True)
     if args.json:
-        args.json.write_text(json.dumps(to_json(machine, results, args.seconds), indent=2) + "\n")
+        write_json(args.json, to_json(machine, results, args.seconds))
     return 0
 
 

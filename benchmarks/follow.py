@@ -45,6 +45,7 @@ if str(REPO) not in sys.path:  # run as a script: this checkout's benchmarks pac
 
 import numpy as np  # noqa: E402
 
+from benchmarks.jsonfile import write_json  # noqa: E402
 from benchmarks.armctl_cli import TipFK, popen_armctl  # noqa: E402
 from armctl.sim.launch import BusHandle, start_bus  # noqa: E402
 
@@ -265,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
         if r["error"]:
             print(f"{r['arm']}: {r['error']}")
     if args.json:
-        Path(args.json).write_text(json.dumps(results, indent=2))
+        write_json(args.json, results)
     return 0
 
 

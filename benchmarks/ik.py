@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import argparse
 import datetime as _dt
-import json
 import math
 import multiprocessing
 import os
@@ -49,6 +48,7 @@ if str(REPO) not in sys.path:  # run as a script: import this checkout's package
 
 import numpy as np  # noqa: E402
 
+from benchmarks.jsonfile import write_json  # noqa: E402
 from benchmarks import peers  # noqa: E402
 from benchmarks.protocol import (  # noqa: E402
     BUDGET_S, MODES, STARTS, TOLERANCE, CellResult, Checker, Mode, Problem, Start, TargetSet, make_problem,
@@ -527,7 +527,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             "skipped": skipped,
             "wall_seconds": elapsed,
         }
-        args.json.write_text(json.dumps(doc, indent=2, default=float) + "\n")
+        write_json(args.json, doc)
         print(f"wrote {args.json}")
     return 0
 

@@ -15,7 +15,6 @@ Usage (from the repository root)::
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import statistics
 import sys
@@ -28,6 +27,7 @@ if str(REPO) not in sys.path:
 
 import numpy as np  # noqa: E402
 
+from benchmarks.jsonfile import write_json  # noqa: E402
 from armctl import models  # noqa: E402
 from armctl.controller.ik import solve, solve_many  # noqa: E402
 from armctl.controller.kinematics import Chain  # noqa: E402
@@ -111,7 +111,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"| {r['arm']} | {r['dof']} | {r['mode']} | {r['many_per_s']:,.0f} | {r['many_rate']:.2%} | "
                   f"{r['one_per_s']:,.0f} | {r['one_rate']:.2%} | {r['ratio']:.1f}x |")
     if args.json:
-        Path(args.json).write_text(json.dumps({"machine": machine_info(), "rows": rows}, indent=2))
+        write_json(args.json, {"machine": machine_info(), "rows": rows})
     return 0
 
 

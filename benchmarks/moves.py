@@ -57,6 +57,7 @@ if str(REPO) not in sys.path:  # run as a script: this checkout's benchmarks pac
 
 import numpy as np  # noqa: E402
 
+from benchmarks.jsonfile import write_json  # noqa: E402
 from benchmarks.bus import machine_info  # noqa: E402
 from benchmarks.armctl_cli import TipFK, run_armctl  # noqa: E402
 from armctl.controller.arm import Arm, RefusedError, UnreachableError  # noqa: E402
@@ -306,10 +307,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         print("\ngoals (>= 99% within tolerance; with a fault, every move completes):")
         print("\n".join(goals(summaries, variants)))
     if args.json:
-        Path(args.json).write_text(json.dumps(
-            {"machine": machine, "n": args.n, "seed": args.seed, "tolerance": args.tolerance, "summaries": summaries,
-             "cells": [{"arm": c.arm, "way": c.way, "variant": c.variant, "moves": [asdict(m) for m in c.moves]}
-                       for c in cells]}, indent=1))
+        write_json(args.json, {
+            "machine": machine, "n": args.n, "seed": args.seed, "tolerance": args.tolerance, "summaries": summaries,
+            "cells": [{"arm": c.arm, "way": c.way, "variant": c.variant, "moves": [asdict(m) for m in c.moves]}
+                      for c in cells]}, indent=1)
     return 0
 
 

@@ -36,6 +36,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+from benchmarks.jsonfile import write_json  # noqa: E402
 from armctl.sim.launch import BusHandle, start_bus  # noqa: E402
 from benchmarks.armctl_cli import popen_armctl, run_armctl  # noqa: E402
 from benchmarks.bus import machine_info  # noqa: E402
@@ -135,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{arm:6}  {what[key]:34}  {c['median_s'] * 1e3:6.0f} ms  {c['p90_s'] * 1e3:6.0f} ms  "
                   f"{c['min_s'] * 1e3:6.0f} ms  {c['max_s'] * 1e3:6.0f} ms  {ok} (median)")
     if a.json:
-        Path(a.json).write_text(json.dumps({"machine": info, "goal_s": GOAL_S, "results": results}, indent=2))
+        write_json(a.json, {"machine": info, "goal_s": GOAL_S, "results": results})
     return 0
 
 

@@ -51,6 +51,7 @@ if str(REPO) not in sys.path:  # run as a script: this checkout's benchmarks pac
 
 import numpy as np  # noqa: E402
 
+from benchmarks.jsonfile import write_json  # noqa: E402
 from benchmarks.armctl_cli import TipFK, popen_armctl, run_armctl  # noqa: E402
 from benchmarks.bus import machine_info  # noqa: E402
 from benchmarks.follow import stats  # noqa: E402
@@ -299,7 +300,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{r['pair']}: {r['error']}")
     if args.json:
         doc = {"machine": machine, "args": vars(args), "results": results}
-        Path(args.json).write_text(json.dumps(doc, indent=2) + "\n")
+        write_json(args.json, doc)
     return 0
 
 

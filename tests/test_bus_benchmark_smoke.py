@@ -11,10 +11,12 @@ from __future__ import annotations
 import json
 import math
 
+import numpy as np
 import pytest
 
 from benchmarks import bus as bench
 from benchmarks import bus_report
+from benchmarks.jsonfile import write_json
 
 # A starved machine may make the driver give up on a reply (after its retries): that is load, not a
 # wrong value, so a cell may end on a CommError; any other error fails the test.
@@ -65,11 +67,22 @@ def test_loop_at_100_hz_over_the_virtual_bus(vendor: str, tmp_path) -> None:
     text = bus_report.format_report(machine, [r], 0.5)
     assert vendor in text and f"{s.total} B" in text and r.verdict in text
     path = tmp_path / "bus.json"
-    path.write_text(json.dumps(bus_report.to_json(machine, [r], 0.5)))
-    saved = json.loads(path.read_text())
+    write_json(path, bus_report.to_json(machine, [r], 0.5))
+    saved = json.loads(path.read_text(), parse_constant=_not_json)  # strict JSON: no NaN for what was not measured
     assert saved["results"][0]["sizes"]["total"] == s.total
     assert saved["results"][0]["cells"][0]["ticks"] == cell.ticks
     assert saved["machine"]["cores"] >= 1
+
+
+def _not_json(name: str) -> None:
+    raise ValueError(f"{name} is not JSON")
+
+
+def test_benchmark_json_is_strict_with_null_for_what_was_not_measured(tmp_path) -> None:
+    doc = {"a": math.nan, "b": [1.5, math.inf, np.float64(2.0)], "c": np.array([np.nan, 3.0]), "d": "x", "e": 4}
+    write_json(tmp_path / "r.json", doc)
+    assert json.loads((tmp_path / "r.json").read_text(), parse_constant=_not_json) == {
+        "a": None, "b": [1.5, None, 2.0], "c": [None, 3.0], "d": "x", "e": 4}
 
 
 @pytest.mark.parametrize("vendor", ["dynamixel", "feetech"])
