@@ -8,6 +8,7 @@ Shared by the arm.toml schema (``controller.config``) and the user's file
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -82,11 +83,17 @@ def check_vector(file: str | Path, section: str, key: str, v: object, *, unit: b
     return (float(a[0]), float(a[1]), float(a[2]))
 
 
-def check_keys(file: str | Path, section: str, table: object, allowed: tuple[str, ...], required: tuple[str, ...] = ()) -> dict:
+def check_keys(file: str | Path, section: str, table: object, allowed: tuple[str, ...], required: tuple[str, ...] = (),
+               renamed: Mapping[str, str] | None = None) -> dict:
+    """``table`` if it is a table of ``allowed`` keys holding every ``required`` one; ConfigError naming the
+    first that is not. ``renamed``: old key -> the key it is now, said in the error."""
     if not isinstance(table, dict):
         raise ConfigError(f"{in_file(file, section)}: expected a table, got {type_name(table)} {table!r}")
     for key in table:
         if key not in allowed:
+            new = (renamed or {}).get(key)
+            if new is not None:
+                raise ConfigError(f"{in_file(file, section)}: key {key!r} is now called {new!r}: rename it")
             raise ConfigError(f"{in_file(file, section)}: unknown key {key!r}; allowed keys: {', '.join(allowed)}")
     for key in required:
         if key not in table:

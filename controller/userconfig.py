@@ -54,6 +54,7 @@ EXIT_POLICIES = tuple(p.value for p in ExitPolicy)
 
 CALIBRATION_KEYS = ("zero_ticks", "direction", "lower", "upper")
 SETTINGS_KEYS = ("port", "exit_policy", "rate_hz", "real_time_factor", "orientation_tolerance_deg")
+SETTINGS_RENAMED = {"speed": "real_time_factor"}  # the simulation's speed (sim s per wall s), so named before
 # The control loop's rate: below 10 Hz the goals step too coarsely to track a trajectory; above
 # 1 kHz no serial bus answers a sync read in time (every tick would overrun).
 RATE_RANGE_HZ = (10.0, 1000.0)
@@ -219,7 +220,7 @@ def load_user_config(arm_name: str, path: str | Path | None = None, *, missing_o
             lower=check_number(p, sec, "lower", e["lower"]) if "lower" in e else None,
             upper=check_number(p, sec, "upper", e["upper"]) if "upper" in e else None,
         )
-    s = check_keys(p, "[settings]", data.get("settings", {}), SETTINGS_KEYS)
+    s = check_keys(p, "[settings]", data.get("settings", {}), SETTINGS_KEYS, renamed=SETTINGS_RENAMED)
     settings = Settings(
         port=check_str(p, "[settings]", "port", s["port"]) if "port" in s else None,
         exit_policy=ExitPolicy(check_str(p, "[settings]", "exit_policy", s["exit_policy"], EXIT_POLICIES)) if "exit_policy" in s else None,

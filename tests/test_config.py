@@ -415,6 +415,7 @@ def test_missing_user_file_is_an_empty_config(tmp_path, monkeypatch):
         ("[settings]\nexit_policy = 'drop'\n", "[settings] key 'exit_policy': expected one of 'hold', 'torque-off', 'rest', got 'drop'"),
         ("[settings]\nrate_hz = 0\n", "[settings] key 'rate_hz': expected a positive number, got 0"),
         ("[settings]\nbaud = 57600\n", "[settings]: unknown key 'baud'; allowed keys: port, exit_policy, rate_hz, real_time_factor"),
+        ("[settings]\nspeed = 2.0\n", "[settings]: key 'speed' is now called 'real_time_factor': rename it"),
         ("colour = 1\n", "unknown key 'colour'; allowed keys: arm, calibration, settings"),
         ("[settings\n", "not valid TOML"),
     ],
