@@ -128,10 +128,26 @@ def _errors(mode: str, R: NDArray, p: NDArray, jac: NDArray, goal_p: NDArray, go
 
 
 def _damped_step(rows: NDArray, e: NDArray, lam: NDArray) -> NDArray:
-    """Damped least-squares steps (m, n): (J^T J + lam I) dq = J^T e, per target."""
+    """Damped least-squares steps (m, n): (J^T J + lam I) dq = J^T e, per target.
+
+    With 3 rows (position) and more joints the same step is J^T (J J^T + lam I)^-1 e, whose 3 x 3
+    system is solved in closed form (its adjugate) over all targets at once: a batched LAPACK solve
+    of the n x n system was a third of ``solve_many``'s time."""
+    k, n = rows.shape[1], rows.shape[2]
+    if k == 3 and n > 3:
+        S = np.einsum("mik,mjk->mij", rows, rows)
+        a, b, c = S[:, 0, 0] + lam, S[:, 0, 1], S[:, 0, 2]
+        d, f, g = S[:, 1, 1] + lam, S[:, 1, 2], S[:, 2, 2] + lam
+        c11, c12, c13 = d * g - f * f, c * f - b * g, b * f - c * d
+        c22, c23, c33 = a * g - c * c, b * c - a * f, a * d - b * b
+        det = a * c11 + b * c12 + c * c13
+        e0, e1, e2 = e[:, 0], e[:, 1], e[:, 2]
+        x = np.stack([c11 * e0 + c12 * e1 + c13 * e2, c12 * e0 + c22 * e1 + c23 * e2,
+                      c13 * e0 + c23 * e1 + c33 * e2], axis=1) / det[:, None]  # fmt: skip
+        return np.einsum("mkn,mk->mn", rows, x)
     rt = rows.transpose(0, 2, 1)
     A = rt @ rows
-    A[:, np.arange(rows.shape[2]), np.arange(rows.shape[2])] += lam[:, None]
+    A[:, np.arange(n), np.arange(n)] += lam[:, None]
     return np.linalg.solve(A, rt @ e[:, :, None])[:, :, 0]
 
 
