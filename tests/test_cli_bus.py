@@ -116,6 +116,10 @@ def scan(port: str, tmp_path: Path, *extra: str) -> list[dict]:
     return json.loads(r.stdout)["servos"]
 
 
+# ``armctl scan`` pings each id once with a short reply wait (about 7 ms on a pty) and asks slowly only where
+# a servo answered: a virtual bus starved by the parallel workers missed the one servo of the setup-servo
+# test in CI. Judged on the bus's timing, these run with the serial tests (tests/conftest.py).
+@pytest.mark.serial
 @pytest.mark.parametrize("arm,baud", [("so101", None), ("koch", 57_600), ("so101", 500_000)])
 def test_scan_finds_every_servo_at_its_baud(arm: str, baud: int | None, tmp_path: Path) -> None:
     with start_bus(arm, baud=baud) as bus:
@@ -126,6 +130,7 @@ def test_scan_finds_every_servo_at_its_baud(arm: str, baud: int | None, tmp_path
         assert models == ({"sts3215"} if arm == "so101" else {"xl430-w250", "xl330-m288"})
 
 
+@pytest.mark.serial
 @pytest.mark.parametrize("arm,joint,baud", [("so101", "elbow_flex", 500_000), ("koch", "wrist_flex", 1_000_000)])
 def test_setup_servo_gives_a_new_servo_its_id_and_baud(arm: str, joint: str, baud: int, tmp_path: Path) -> None:
     with start_bus(arm, servos=[joint], factory_new=[joint]) as bus:

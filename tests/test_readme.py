@@ -308,7 +308,14 @@ def _sections() -> list[str]:
     return seen
 
 
-@pytest.mark.parametrize("section", _sections())
+def _scans(section: str) -> bool:
+    """Whether the section runs ``armctl scan`` or ``setup-servo``, whose short ping waits are judged on the
+    virtual bus's timing (see tests/test_cli_bus.py): such a section runs with the serial tests."""
+    return any(shlex.split(c)[1:2] in (["scan"], ["setup-servo"])
+               for b in SHELL_BLOCKS[2:] if b.section == section for c in commands(b) if is_armctl(c))
+
+
+@pytest.mark.parametrize("section", [pytest.param(s, marks=pytest.mark.serial) if _scans(s) else s for s in _sections()])
 def test_readme_section_runs_as_written(section: str, shell: Shell) -> None:
     """Every armctl command of the section's blocks, in order, in one pair of terminals."""
     blocks = [b for b in SHELL_BLOCKS[2:] if b.section == section]
