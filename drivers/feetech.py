@@ -65,10 +65,12 @@ from armctl.drivers.tables import Reg, ServoModel, decode, field_of
 
 # A Feetech reply carries no time stamp: its length is the one thing it says about the request it answers.
 # So a state read never asks for a length that an unanswered earlier request to one of its servos had, for
-# as long as that reply may still come (``suspect_s``): it asks for a span holding the state block, longer
-# at the end by up to STALE_TAIL bytes (Moving at 66, Present Current at 69), then earlier at the front down
-# to Torque Enable (40) (Feetech STS3215 memory table), which gives 19 lengths besides the block's own.
+# as long as that reply may still come (``suspect_s``), nor the length of another block the bus reads: it
+# asks for a span holding the state block, longer at the end by up to STALE_TAIL bytes (Moving at 66,
+# Present Current at 69), then earlier at the front (down to Torque Enable, 40; Feetech STS3215 memory
+# table), at most STALE_EXTRA bytes longer in all (each byte more is 10 us per servo at 1 Mbit/s).
 STALE_TAIL = 3
+STALE_EXTRA = 8
 # A suspect servo's reply whose position lies behind the last one used, against the velocity that one
 # reported, by more than this [rad] (3 ticks: a reading's noise), within STALE_WINDOW_S of it, is old.
 STALE_BEHIND_RAD = 3 * 2 * math.pi / 4096
@@ -183,8 +185,9 @@ class FeetechBus(SerialServoBus):
 
     def _state_span(self) -> tuple[int, int]:
         """(start, length) of the next state read: the state block itself, or the shortest span holding it
-        whose length no reply still owed by a servo of the bus has (see STALE_TAIL). Should every length be
-        owed, the one owed the longest; the check on positions (``_fresh_replies``) stays as the backstop."""
+        whose length no reply still owed by a servo of the bus has, and no other block the bus reads has
+        (see STALE_TAIL). Should every length be owed, the one owed the longest; the check on positions
+        (``_fresh_replies``) stays as the backstop."""
         start, base = self._state_block
         if self.protocol == "scs":
             return start, base
@@ -200,11 +203,13 @@ class FeetechBus(SerialServoBus):
             return start, base
         front = self.models[0].registers[Reg.TORQUE_ENABLE].address
         spans = [(start, base + k) for k in range(1, STALE_TAIL + 1)]
-        spans += [(start - k, base + STALE_TAIL + k) for k in range(1, start - front + 1)]
+        spans += [(start - k, base + STALE_TAIL + k) for k in range(1, min(start - front, STALE_EXTRA - STALE_TAIL) + 1)]
+        others = {length for _, length in self._other_blocks.values()}
+        spans = [span for span in spans if span[1] not in others]
         for span in spans:
             if span[1] not in owed:
                 return span
-        return min(spans, key=lambda span: owed[span[1]])
+        return min(spans, key=lambda span: owed[span[1]], default=(start, base))
 
     def _note_answers(self, expect: Mapping[int, int], got: Mapping[int, Reply]) -> None:
         super()._note_answers(expect, got)

@@ -20,6 +20,7 @@ subclasses provide discovery, hardware-error decoding and reboot.
 from __future__ import annotations
 
 import abc
+import functools
 import math
 import time
 from collections.abc import Mapping, Sequence
@@ -164,10 +165,10 @@ class SerialServoBus(SerialTransactions):
                 # The first pass leaves part of the budget to ask again for what it lost: a lost last reply
                 # would otherwise hold the whole budget up, and that servo would miss the tick.
                 first = FIRST_PASS_SHARE * (end - now) if passes == 0 else end - now
-                self._deadline = now + max(first, self._reply_floor_s())
+                span, length = self._state_span()
+                self._deadline = now + max(first, self._reply_floor_s((length - self._state_block[1]) * len(ids)))
                 passes += 1
                 self.stats.transactions += 1
-                span, length = self._state_span()
                 try:
                     with self._io("present position"):
                         self._sync_read_tx(span, length, ids)
@@ -385,8 +386,18 @@ class SerialServoBus(SerialTransactions):
             self._deadline = outer
         return {i for i, rep in got.items() if not any(rep.params)}
 
+    @functools.cached_property
+    def _other_blocks(self) -> dict[str, tuple[int, int]]:
+        """(start, length) of the blocks the bus reads besides the state: Torque Enable .. Hardware Error
+        (status and its poll), Torque Enable .. Goal Position (held goals), voltage and temperature."""
+        return {
+            "status": self._span([Reg.TORQUE_ENABLE, Reg.HARDWARE_ERROR]),
+            "held": self._span([Reg.TORQUE_ENABLE, Reg.GOAL_POSITION]),
+            "supply": self._span([Reg.PRESENT_VOLTAGE, Reg.PRESENT_TEMPERATURE]),
+        }
+
     def _held_goals(self) -> np.ndarray | None:
-        start, length = self._span([Reg.TORQUE_ENABLE, Reg.GOAL_POSITION])
+        start, length = self._other_blocks["held"]
         replies = self._sync_read(start, length, "torque enable")
         held = np.full(len(self.servos), np.nan)
         for i, (s, m) in enumerate(zip(self.servos, self.models)):
@@ -396,8 +407,8 @@ class SerialServoBus(SerialTransactions):
         return held
 
     def _status(self) -> list[ServoStatus]:
-        a_start, a_len = self._span([Reg.TORQUE_ENABLE, Reg.HARDWARE_ERROR])
-        b_start, b_len = self._span([Reg.PRESENT_VOLTAGE, Reg.PRESENT_TEMPERATURE])
+        a_start, a_len = self._other_blocks["status"]
+        b_start, b_len = self._other_blocks["supply"]
         a = self._sync_read(a_start, a_len, "hardware error status")
         b = self._sync_read(b_start, b_len, "present input voltage")
         reported = {s.id: _unique(m.decode_errors(field_of(m, Reg.HARDWARE_ERROR, a_start, a[s.id].params))
@@ -421,7 +432,7 @@ class SerialServoBus(SerialTransactions):
     def _poll_status(self, budget: float) -> list[ServoStatus]:
         """One sync read of Torque Enable .. Hardware Error Status within ``budget``: the servos that answered
         valid, with their errors and torque (no voltage or temperature: the poll keeps to a tick's share)."""
-        start, length = self._span([Reg.TORQUE_ENABLE, Reg.HARDWARE_ERROR])
+        start, length = self._other_blocks["status"]
         outer = self._deadline
         deadline = time.monotonic() + max(budget, self._reply_floor_s())
         self._deadline = deadline if outer is None else min(outer, deadline)

@@ -336,13 +336,15 @@ class SerialTransactions(ServoBus):
         elif asked > 1 and 2 * answered < asked:  # a lost reply costs one servo, not most of them
             self._gave_up = elapsed
 
-    def _reply_floor_s(self) -> float:
+    def _reply_floor_s(self, extra_bytes: int = 0) -> float:
         """Shortest wait that can hold a state read's replies [s]: the bytes' time on the wire both ways
-        plus the adapter's latency timer twice (request and reply) and 2 ms, as the SDKs reckon it, or
-        a quarter more than replies have been seen to take (``_pass_s``)."""
+        (``extra_bytes`` more where the read asks for more than the state block) plus the adapter's
+        latency timer twice (request and reply) and 2 ms, as the SDKs reckon it, or a quarter more than
+        replies have been seen to take (``_pass_s``) and the extra bytes' time."""
         sizes = self.packet_sizes()
-        wire = (sizes["read_request"] + sizes["read_replies"]) * 10.0 / self.baud
-        return max(wire + 2.0 * self._latency_s + 0.002, 1.25 * self._pass_s)
+        extra = extra_bytes * 10.0 / self.baud
+        wire = (sizes["read_request"] + sizes["read_replies"]) * 10.0 / self.baud + extra
+        return max(wire + 2.0 * self._latency_s + 0.002, 1.25 * self._pass_s + extra)
 
     def retry_budget(self, seconds: float):  # type: ignore[override]
         return super().retry_budget(max(seconds, self._reply_floor_s()))

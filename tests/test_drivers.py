@@ -631,6 +631,26 @@ def test_broadcast_ping_scan_counts_a_cut_frame_and_reads_on_past_a_garbled_leng
     assert [sid for sid, _ in frames] == [1] and corrupt == 1
 
 
+def test_a_feetech_state_read_never_takes_the_length_of_another_block_or_grows_past_its_bound() -> None:
+    """A servo that keeps missing its replies owes one length after another (``FeetechBus._state_span``):
+    the spans grow, but never to the length of the status block the control loop polls (a late reply
+    of one would pass for the other: a reply says only its length) nor more than STALE_EXTRA bytes."""
+    from armctl.drivers.feetech import STALE_EXTRA
+
+    bus = FeetechBus("/dev/null", serial_specs("so101"))
+    start, base = bus.state_block
+    status = bus._other_blocks["status"][1]
+    assert base < status <= base + 3 + (start - 40)  # the spans down to Torque Enable (40) could reach it
+    asked = []
+    for _ in range(40):
+        span = bus._state_span()
+        asked.append(span)
+        bus._note_answers({3: span[1]}, {})  # servo 3 misses every read
+    lengths = {n for _, n in asked}
+    assert status not in lengths and max(lengths) <= base + STALE_EXTRA and len(lengths) == STALE_EXTRA + 1
+    assert all(s <= start and s + n >= start + base for s, n in asked)  # every span holds the state block
+
+
 def test_feetech_leftover_replies_are_counted_by_id_and_length_past_garbage_and_a_bad_checksum() -> None:
     """The bytes a Feetech read throws away are read for the late replies in them (each is one reply the
     driver no longer waits for: ``FeetechBus._state_span``); the frames come from the emulator's encoder."""
