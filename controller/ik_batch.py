@@ -127,23 +127,34 @@ def _errors(mode: str, R: NDArray, p: NDArray, jac: NDArray, goal_p: NDArray, go
     return e, rows, pe, angle
 
 
+# The closed-form 3 x 3 solve of ``_damped_step`` is used where its determinant is at least this fraction of
+# the product of the diagonal (Hadamard: at most 1); below it, cancellation eats the digits.
+CLOSED_FORM_MIN = 1e-8
+
+
 def _damped_step(rows: NDArray, e: NDArray, lam: NDArray) -> NDArray:
     """Damped least-squares steps (m, n): (J^T J + lam I) dq = J^T e, per target.
 
     With 3 rows (position) and more joints the same step is J^T (J J^T + lam I)^-1 e, whose 3 x 3
     system is solved in closed form (its adjugate) over all targets at once: a batched LAPACK solve
-    of the n x n system was a third of ``solve_many``'s time."""
+    of the n x n system was a third of ``solve_many``'s time. Where the determinant is lost to
+    cancellation (J J^T of rank 1 or 2 with almost no damping: under ``CLOSED_FORM_MIN`` of the
+    diagonal's product), those targets' systems go to LAPACK."""
     k, n = rows.shape[1], rows.shape[2]
     if k == 3 and n > 3:
         S = np.einsum("mik,mjk->mij", rows, rows)
-        a, b, c = S[:, 0, 0] + lam, S[:, 0, 1], S[:, 0, 2]
-        d, f, g = S[:, 1, 1] + lam, S[:, 1, 2], S[:, 2, 2] + lam
+        S[:, [0, 1, 2], [0, 1, 2]] += lam[:, None]
+        a, b, c = S[:, 0, 0], S[:, 0, 1], S[:, 0, 2]
+        d, f, g = S[:, 1, 1], S[:, 1, 2], S[:, 2, 2]
         c11, c12, c13 = d * g - f * f, c * f - b * g, b * f - c * d
         c22, c23, c33 = a * g - c * c, b * c - a * f, a * d - b * b
         det = a * c11 + b * c12 + c * c13
+        bad = ~(np.abs(det) > CLOSED_FORM_MIN * np.abs(a * d * g))  # nan included
         e0, e1, e2 = e[:, 0], e[:, 1], e[:, 2]
         x = np.stack([c11 * e0 + c12 * e1 + c13 * e2, c12 * e0 + c22 * e1 + c23 * e2,
-                      c13 * e0 + c23 * e1 + c33 * e2], axis=1) / det[:, None]  # fmt: skip
+                      c13 * e0 + c23 * e1 + c33 * e2], axis=1) / np.where(bad, 1.0, det)[:, None]  # fmt: skip
+        if bad.any():
+            x[bad] = np.linalg.solve(S[bad], e[bad][:, :, None])[:, :, 0]
         return np.einsum("mkn,mk->mn", rows, x)
     rt = rows.transpose(0, 2, 1)
     A = rt @ rows
