@@ -316,11 +316,13 @@ class SerialTransactions(ServoBus):
         """(start address, length) the next state read asks: the state block, or a span that holds it."""
         return self._state_block
 
-    def _to_block(self, replies: Mapping[int, Reply], start: int) -> dict[int, Reply]:
+    def _to_block(self, replies: Mapping[int, Reply], start: int) -> Mapping[int, Reply]:
         """State replies of a span read from ``start`` with the bytes before the state block cut off, so that
-        they decode from the block's start like any other."""
+        they decode from the block's start like any other (read from the block's start: as they are)."""
         cut = self._state_block[0] - start
-        return {i: r if cut == 0 else Reply(r.id, r.error, r.params[cut:]) for i, r in replies.items()}
+        if cut == 0:
+            return replies
+        return {i: Reply(r.id, r.error, r.params[cut:]) for i, r in replies.items()}
 
     def _newer(self, a: Reply, b: Reply, start: int) -> Reply | None:
         """Of two state replies from one servo, the newer, where the state block tells (else None)."""
