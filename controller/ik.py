@@ -212,6 +212,7 @@ class Solver:
         orientation_tolerance: float = 1e-6,
         max_iterations: int = 60,
         max_restarts: int = 1000,
+        start_attempt: int = 0,
         timeout: float | None = 0.01,
         first_timeout: float | None = None,
         seed: int | np.random.Generator = 0,
@@ -238,6 +239,9 @@ class Solver:
         position_tolerance [m], orientation_tolerance [rad]: success thresholds.
         max_iterations: per attempt. max_restarts: attempts after the seed (from the
             lookup table nearest to the target first, then random ones).
+        start_attempt: the attempt to begin with: 0 (the default) the seed, k the k-th
+            restart, the earlier ones taken as made and failed (``solve_many`` hands on
+            this way the few targets its batch has not solved); at most max_restarts.
         timeout: time budget [s] for all attempts and the final polish of the closest
             configuration when none converged (None: only max_restarts bounds it,
             and the result is deterministic). first_timeout: the budget [s] for the first
@@ -275,9 +279,11 @@ class Solver:
         if first_timeout is not None and timeout is not None:
             first_timeout = min(first_timeout, timeout)
         for name, v, least in (("max_iterations", max_iterations, 1), ("max_restarts", max_restarts, 0),
-                               ("solutions", solutions, 1)):  # fmt: skip
+                               ("solutions", solutions, 1), ("start_attempt", start_attempt, 0)):  # fmt: skip
             if not isinstance(v, int) or v < least:
                 raise ValueError(f"{name} must be an integer >= {least}; got {v!r}")
+        if start_attempt > max_restarts:
+            raise ValueError(f"start_attempt must be at most max_restarts ({max_restarts}); got {start_attempt}")
         mjdata = None
         if check_collisions:
             mjdata = mujoco.MjData(chain.model)
@@ -290,12 +296,24 @@ class Solver:
                             None if timeout is None else start + (1.0 - _POLISH_SHARE) * timeout, clock)  # fmt: skip
         first_deadline = None if first_timeout is None else start + (1.0 - _POLISH_SHARE) * first_timeout
         evaluate = evaluator(chain, goals, self._kernels)
-        rng = seed if isinstance(seed, np.random.Generator) else None  # made on the first restart
+        rng = seed if isinstance(seed, np.random.Generator) else None  # made on the first random restart
+
+        def restart_q(k: int) -> list[float]:
+            """Where restart k starts: the lookup table's k-th nearest configuration, then random ones."""
+            nonlocal rng
+            if k <= len(near):  # type: ignore[arg-type]
+                return clip(data, near[k - 1])[0]  # type: ignore[index]
+            if rng is None:
+                rng = np.random.default_rng(seed)
+            return clip(data, chain.random(rng).tolist())[0]
 
         found: list[tuple[float, Attempt, tuple[tuple[str, str], ...]]] = []
         best: tuple[tuple[float, bool], Attempt, tuple[tuple[str, str], ...]] | None = None
-        iterations, restarts, q = 0, 0, seed_q
+        iterations, restarts, q = 0, start_attempt, seed_q
         near = None
+        if restarts:
+            near = seeds.nearest(table, goals)  # type: ignore[arg-type]
+            q = restart_q(restarts)
         while True:
             att = descend(chain, data, evaluate, q, settings)
             iterations += att.iterations
@@ -318,12 +336,7 @@ class Solver:
             restarts += 1
             if near is None:
                 near = seeds.nearest(table, goals)  # type: ignore[arg-type]
-            if restarts <= len(near):
-                q, _ = clip(data, near[restarts - 1])
-            else:
-                if rng is None:
-                    rng = np.random.default_rng(seed)
-                q, _ = clip(data, chain.random(rng).tolist())
+            q = restart_q(restarts)
         if found:
             _, att, hits = min(found, key=lambda f: f[0])
             reason = StopReason.CONVERGED
@@ -379,8 +392,8 @@ class Solver:
         chain = self.chain
         goal_p, goal_r, tool, seeds_q = ik_batch.parse(chain, targets, q0, mode, axis, tool_axis)
 
-        def one(i: int, restarts: int = max_restarts) -> IKResult:
-            """Target ``i`` by itself, from its seed (deterministic: no clock)."""
+        def one(i: int, start_attempt: int = 0) -> IKResult:
+            """Target ``i`` by itself from attempt ``start_attempt`` (0: its seed; deterministic: no clock)."""
             if mode == "pose":
                 X = np.eye(4)
                 X[:3, :3], X[:3, 3] = goal_r[i], goal_p[i]  # type: ignore[index]
@@ -389,10 +402,11 @@ class Solver:
                 task = Task(goal_p[i], tip, mode, None if goal_r is None else goal_r[i], tool)  # type: ignore[arg-type]
             return self.solve([task], seeds_q[i], position_tolerance=position_tolerance, timeout=None,
                               orientation_tolerance=orientation_tolerance, max_iterations=max_iterations,
-                              max_restarts=restarts, seed=seed + i, limits=limits)  # fmt: skip
+                              max_restarts=max_restarts, start_attempt=start_attempt, seed=seed + i,
+                              limits=limits)  # fmt: skip
 
-        def finish(i: int, restarts: int) -> tuple[np.ndarray, bool, float, float, int, int]:
-            r = one(i, restarts)
+        def finish(i: int, attempt: int) -> tuple[np.ndarray, bool, float, float, int, int]:
+            r = one(i, attempt)
             return np.asarray(r.q), r.success, r.position_error, r.orientation_error, r.iterations, r.restarts
 
         if any(j.kind is JointKind.BALL for j in chain.joints):  # rotation-vector terms branch per value

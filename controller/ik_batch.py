@@ -130,17 +130,26 @@ def _errors(mode: str, R: NDArray, p: NDArray, jac: NDArray, goal_p: NDArray, go
 # The closed-form 3 x 3 solve of ``_damped_step`` is used where its determinant is at least this fraction of
 # the product of the diagonal (Hadamard: at most 1); below it, cancellation eats the digits.
 CLOSED_FORM_MIN = 1e-8
+# From this many targets on, the other damped systems are solved by a Cholesky factorisation written over
+# arrays of targets (``_cholesky_step``): 2x faster than the batched LAPACK solve at 1000 targets and 3.5-4.4x
+# at 10,000 (6 x 5 to 6 x 7 Jacobians, one BLAS thread), but slower below a few hundred, where numpy's cost
+# per call is most of it.
+CHOLESKY_MIN = 300
+# A pivot of the Cholesky factorisation under this fraction of its diagonal entry (round-off on a system
+# that is singular but for a tiny damping) sends the target's system to LAPACK.
+PIVOT_MIN = 1e-12
 
 
 def _damped_step(rows: NDArray, e: NDArray, lam: NDArray) -> NDArray:
     """Damped least-squares steps (m, n): (J^T J + lam I) dq = J^T e, per target.
 
-    With 3 rows (position) and more joints the same step is J^T (J J^T + lam I)^-1 e, whose 3 x 3
-    system is solved in closed form (its adjugate) over all targets at once: a batched LAPACK solve
-    of the n x n system was a third of ``solve_many``'s time. Where the determinant is lost to
-    cancellation (J J^T of rank 1 or 2 with almost no damping: under ``CLOSED_FORM_MIN`` of the
-    diagonal's product), those targets' systems go to LAPACK."""
-    k, n = rows.shape[1], rows.shape[2]
+    Where J has fewer rows k than joints n, the same step is J^T (J J^T + lam I)^-1 e (the push-through
+    identity), a k x k system. With 3 rows (position) that system is solved in closed form (its
+    adjugate) over all targets at once: a batched LAPACK solve of the n x n system was a third of
+    ``solve_many``'s time. Where the determinant is lost to cancellation (J J^T of rank 1 or 2 with
+    almost no damping: under ``CLOSED_FORM_MIN`` of the diagonal's product), those targets' systems go
+    to LAPACK. Other shapes: ``_cholesky_step`` for ``CHOLESKY_MIN`` targets or more, LAPACK below."""
+    m, k, n = rows.shape
     if k == 3 and n > 3:
         S = np.einsum("mik,mjk->mij", rows, rows)
         S[:, [0, 1, 2], [0, 1, 2]] += lam[:, None]
@@ -156,10 +165,77 @@ def _damped_step(rows: NDArray, e: NDArray, lam: NDArray) -> NDArray:
         if bad.any():
             x[bad] = np.linalg.solve(S[bad], e[bad][:, :, None])[:, :, 0]
         return np.einsum("mkn,mk->mn", rows, x)
+    if m >= CHOLESKY_MIN:
+        return _cholesky_step(rows, e, lam)
+    return _lapack_step(rows, e, lam)
+
+
+def _lapack_step(rows: NDArray, e: NDArray, lam: NDArray) -> NDArray:
+    """``_damped_step`` by one batched LAPACK solve of the s x s systems (s = min(k, n), as
+    ``_cholesky_step``: with fewer rows than joints the n x n system is singular but for the damping)."""
+    k, n = rows.shape[1], rows.shape[2]
     rt = rows.transpose(0, 2, 1)
+    if k < n:
+        S = rows @ rt
+        S[:, np.arange(k), np.arange(k)] += lam[:, None]
+        return (rt @ np.linalg.solve(S, e[:, :, None]))[:, :, 0]
     A = rt @ rows
     A[:, np.arange(n), np.arange(n)] += lam[:, None]
     return np.linalg.solve(A, rt @ e[:, :, None])[:, :, 0]
+
+
+def _cholesky_step(rows: NDArray, e: NDArray, lam: NDArray) -> NDArray:
+    """``_damped_step`` by a Cholesky factorisation of the s x s system (s = min(k, n): J^T J + lam I, or
+    J J^T + lam I where J has fewer rows than joints) written entry by entry over arrays of all targets:
+    every entry of the factor is one contiguous array of m values, so each of its few hundred operations
+    is one numpy call for all targets. A target whose pivot falls under ``PIVOT_MIN`` of its diagonal
+    entry is solved by LAPACK instead."""
+    m, k, n = rows.shape
+    R = np.ascontiguousarray(rows.transpose(1, 2, 0))  # (k, n, m): R[r, c] is row r, column c over targets
+    E = np.ascontiguousarray(e.T)  # (k, m)
+    push = k < n
+    s = k if push else n
+    S: list[list[NDArray]] = [[] for _ in range(s)]  # the lower triangle, S[i][j] for j <= i
+    for i in range(s):
+        for j in range(i + 1):
+            S[i].append(np.einsum("cm,cm->m", R[i], R[j]) if push else np.einsum("rm,rm->m", R[:, i], R[:, j]))
+        S[i][i] = S[i][i] + lam
+    b = list(E) if push else list(np.einsum("rim,rm->im", R, E))
+    L: list[list[NDArray]] = [[] for _ in range(s)]
+    inv: list[NDArray] = []  # 1 / L[j][j]
+    bad = np.zeros(m, bool)
+    for j in range(s):
+        d = S[j][j]
+        for p in range(j):
+            d = d - L[j][p] * L[j][p]
+        bad |= ~(d > PIVOT_MIN * S[j][j])  # nan included
+        inv.append(1.0 / np.sqrt(np.where(bad, 1.0, d)))
+        for i in range(j, s):
+            if i == j:
+                L[j].append(1.0 / inv[j])
+                continue
+            v = S[i][j]
+            for p in range(j):
+                v = v - L[i][p] * L[j][p]
+            L[i].append(v * inv[j])
+    y: list[NDArray] = []
+    for i in range(s):
+        v = b[i]
+        for p in range(i):
+            v = v - L[i][p] * y[p]
+        y.append(v * inv[i])
+    x: list[NDArray] = [y[0]] * s
+    for i in reversed(range(s)):
+        v = y[i]
+        for p in range(i + 1, s):
+            v = v - L[p][i] * x[p]
+        x[i] = v * inv[i]
+    X = np.stack(x)  # (s, m)
+    dq = np.einsum("cnm,cm->mn", R, X) if push else np.ascontiguousarray(X.T)
+    if bad.any():
+        idx = np.flatnonzero(bad)
+        dq[idx] = _lapack_step(rows[idx], e[idx], lam[idx])
+    return dq
 
 
 def _targets(chain: Chain, targets: ArrayLike, mode: str, axis: ArrayLike | None,
@@ -218,8 +294,9 @@ def solve_batch(chain: Chain, kernel: Kernel, table: seeds.Table, max_step: NDAr
                 finish: Finish | None = None) -> BatchResult:  # fmt: skip
     """The vectorised solve of the arrays ``parse`` returns, in chunks of ``_CHUNK`` targets, with
     the chain's batched ``kernel``, lookup ``table`` and largest step per coordinate ``max_step``
-    (a chain without ball joints). ``finish(i, restarts_left)``, if given, solves target ``i`` by
-    itself from its seed once no more than ``TAIL`` of a chunk are still searching."""
+    (a chain without ball joints). ``finish(i, attempt)``, if given, solves target ``i`` by itself once
+    no more than ``TAIL`` of a chunk are still searching, beginning again at the attempt it was making
+    (0: its seed; k: its k-th restart)."""
     M, n = len(goal_p), chain.n
     lower, upper = chain.lower.copy(), chain.upper.copy()
     if limits is not None:
@@ -239,14 +316,14 @@ def solve_batch(chain: Chain, kernel: Kernel, table: seeds.Table, max_step: NDAr
             r[a:b] = v
         for i in out[-1]:  # the chunk's tail, target by target: solve's answer (a miss polished to its closest)
             g = a + int(i)
-            q_out[g], results[0][g], results[1][g], results[2][g], its, rs = finish(
-                g, max(0, max_restarts - int(results[4][g])))  # type: ignore[misc]
+            q_out[g], results[0][g], results[1][g], results[2][g], its, results[4][g] = finish(
+                g, int(results[4][g]))  # type: ignore[misc]
             results[3][g] += its
-            results[4][g] += rs
     return BatchResult(q_out, *results)  # type: ignore[arg-type]
 
 
-#: ``finish(i, restarts_left) -> (q, success, position_error, orientation_error, iterations, restarts)``
+#: ``finish(i, attempt) -> (q, success, position_error, orientation_error, iterations, restarts)``, restarts
+#: counted from the seed
 Finish = Callable[[int, int], tuple[NDArray, bool, float, float, int, int]]
 
 
@@ -342,14 +419,13 @@ def _solve_chunk(chain: Chain, kernel: Kernel, lookup: seeds.Table, tip: int, mo
         for _ in range(ACTIVE_ROUNDS - 1):  # pin the coordinates the step carries past a limit, solve again
             y = cur + alpha[:, None] * dq
             hit = (y < lower) | (y > upper)
-            if not hit.any():
+            h = np.flatnonzero(hit.any(axis=1))  # only these targets' steps change
+            if not h.size:
                 break
-            pinned = np.where(y < lower, lower, upper)
-            dq_pin = np.where(hit, (pinned - cur) / alpha[:, None], 0.0)
-            free = ~hit
-            rows_free = rows * free[:, None, :]
-            e_free = e - (rows @ dq_pin[:, :, None])[:, :, 0]
-            dq = np.where(hit, dq_pin, _damped_step(rows_free, e_free, lam))
+            hit, a_h, cur_h, rows_h = hit[h], alpha[h, None], cur[h], rows[h]
+            dq_pin = np.where(hit, (np.where(y[h] < lower, lower, upper) - cur_h) / a_h, 0.0)
+            e_free = e[h] - np.einsum("mkn,mn->mk", rows_h, dq_pin)
+            dq[h] = np.where(hit, dq_pin, _damped_step(rows_h * ~hit[:, None, :], e_free, lam[h]))
         it[active] += 1
         iterations[active] += 1
         # halve the step while the cost grows (``HALVINGS`` times); no descent ends the attempt

@@ -89,3 +89,45 @@ def test_bad_input_is_named(kwargs: dict, words: str) -> None:
     chain = Chain.from_mjcf(path, tip, base)
     with pytest.raises(ValueError, match=words):
         solve_many(chain, **kwargs)
+
+
+@pytest.mark.parametrize(("k", "n"), [(3, 5), (6, 5), (5, 5), (6, 6), (6, 7), (6, 4)])
+@pytest.mark.parametrize("m", [40, 1500])  # under and over CHOLESKY_MIN: LAPACK, and the factorisation over arrays
+def test_the_damped_step_solves_its_normal_equations(k: int, n: int, m: int) -> None:
+    """(J^T J + lam I) dq = J^T e to round-off for every target (backward error), also where J is rank
+    deficient and the damping all but nothing; where J has full rank, the SVD's answer to 1e-9."""
+    from armctl.controller.ik_batch import _damped_step
+
+    rng = np.random.default_rng(k * 100 + n + m)
+    J = rng.standard_normal((m, k, n))
+    J[: m // 5, :, -1] = J[: m // 5, :, 0]  # a fifth of them rank deficient
+    e = rng.standard_normal((m, k))
+    lam = 10.0 ** rng.uniform(-12.0, 0.0, m)
+    dq = _damped_step(J, e, lam)
+    A = np.einsum("mki,mkj->mij", J, J) + lam[:, None, None] * np.eye(n)
+    b = np.einsum("mki,mk->mi", J, e)
+    residual = np.linalg.norm(np.einsum("mij,mj->mi", A, dq) - b, axis=1)
+    scale = np.linalg.norm(A, axis=(1, 2)) * np.linalg.norm(dq, axis=1) + np.linalg.norm(b, axis=1)
+    assert np.all(residual <= 1e-12 * scale), np.max(residual / scale)
+    U, s, Vt = np.linalg.svd(J[m // 5:], full_matrices=False)
+    ref = np.einsum("mji,mj->mi", Vt, s / (s * s + lam[m // 5:, None]) * np.einsum("mkj,mk->mj", U, e[m // 5:]))
+    assert np.allclose(dq[m // 5:], ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
+
+
+def test_a_search_begun_at_a_later_attempt_is_that_attempt_of_the_whole_search() -> None:
+    """start_attempt=k starts at restart k (the lookup table's k-th nearest configuration) with the
+    attempts before it counted as made: the same answer as the whole search, in fewer iterations."""
+    path, tip, base, _ = shipped("so101")
+    chain = Chain.from_mjcf(path, tip, base)
+    _, X = reachable(chain, 200, seed=11)
+    kw = {"mode": "pose", "position_tolerance": TOL, "orientation_tolerance": TOL, "timeout": None}
+    whole = [solve(chain, x, **kw) for x in X]
+    picked = [i for i, r in enumerate(whole) if r.success and 2 <= r.restarts <= 20][:5]
+    assert picked, "no target of the sample needed a few restarts"
+    for i in picked:
+        later = solve(chain, X[i], start_attempt=whole[i].restarts, **kw)
+        assert later.success and later.restarts == whole[i].restarts
+        assert later.iterations < whole[i].iterations
+        assert np.allclose(later.q, whole[i].q, atol=1e-12)
+    with pytest.raises(ValueError, match="start_attempt must be at most max_restarts"):
+        solve(chain, X[0], max_restarts=3, start_attempt=4)
