@@ -64,9 +64,7 @@ Kernel = Callable[[list[NDArray[np.float64]]], tuple]
 def compile_kernel(chain: Chain) -> Kernel:
     """The chain's ``fkjac`` kernel compiled over numpy arrays: q as n arrays of shape (m,)
     (a ``controller.ik.Solver`` compiles it once and keeps it)."""
-    namespace: dict[str, object] = {"cos": np.cos, "sin": np.sin}
-    exec(compile(chain.source, f"<batched chain {'+'.join(chain.tips)}>", "exec"), namespace)
-    return namespace["fkjac"]  # type: ignore[return-value]
+    return chain.array_kernel("fkjac")
 
 
 def _evaluate(kernel: Kernel, tip: int, q: NDArray[np.float64]) -> tuple[NDArray, NDArray, NDArray]:
@@ -339,7 +337,7 @@ def _table_seeds(table: seeds.Table, tip: int, mode: str, goal_p: NDArray, goal_
     elif mode == "axis":
         w[:, 3:12] = (-2.0 * seeds.ROTATION_WEIGHT * goal_r[:, :, None] * tool[None, None, :]).reshape(-1, 9)  # type: ignore[index]
     w[:, 12] = k2
-    d = w @ table.features[tip].T  # (m, table)
+    d = w @ table.features[tip, :, : seeds.BATCH_ROWS]  # (m, rows)
     count = min(count, d.shape[1])
     idx = np.argpartition(d, count - 1, axis=1)[:, :count]
     order = np.take_along_axis(d, idx, axis=1).argsort(axis=1)

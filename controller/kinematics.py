@@ -204,6 +204,14 @@ class Chain:
             raise ValueError(f"{name} must be finite; got {out}")
         return out
 
+    def array_kernel(self, name: str) -> Callable[..., tuple]:
+        """The generated kernel ``name`` ("fk" or "fkjac") compiled over numpy arrays: it takes q as n
+        arrays of shape (m,) and gives per tip the entries of ``kernel_fk`` / ``kernel_fkjac`` as arrays
+        (constant entries stay floats). For chains without ball joints (their terms branch per value)."""
+        namespace: dict[str, object] = {"cos": np.cos, "sin": np.sin}
+        exec(compile(self.source, f"<batched chain {'+'.join(self.tips)}>", "exec"), namespace)  # noqa: S102
+        return namespace[name]  # type: ignore[return-value]
+
     def fk(self, q: ArrayLike, tip: str | None = None) -> NDArray[np.float64]:
         """Tip pose X_BE, shape (4, 4) [m]; ``tip`` picks one of several tips (default: the first)."""
         T = self.kernel_fk(self.check_q(q))[self.tip_index(tip)]

@@ -5,7 +5,8 @@ configurations whose tip is near the target: once per chain (``build``; a
 ``controller.ik.Solver`` builds it before its clock starts and keeps it)
 ``TABLE_SIZE`` configurations are drawn within the limits from a fixed
 RNG and their tip poses stored; for a target, the ``NEAREST`` of them closest in
-task space come first, nearest first. The distance adds the squared position
+task space come first, nearest first. ``solve_many`` looks in the first
+``BATCH_ROWS`` only (its distances are one matrix of targets by rows). The distance adds the squared position
 error relative to the chain's reach and, in modes "pose" and "axis", a
 rotation term (2 (1 - cos angle) ~ angle^2 [rad^2]) weighted by
 ``ROTATION_WEIGHT``. Deterministic: the table depends only on the chain.
@@ -19,12 +20,19 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from armctl.controller.chain_model import JointKind
 from armctl.controller.kinematics import Chain
 from armctl.controller.residuals import Goal
 
-__all__ = ["NEAREST", "ROTATION_WEIGHT", "TABLE_SIZE", "Table", "build", "nearest"]
+__all__ = ["BATCH_ROWS", "NEAREST", "ROTATION_WEIGHT", "TABLE_SIZE", "Table", "build", "nearest"]
 
-TABLE_SIZE = 1024  # configurations per chain
+# Configurations per chain. A pose has 6 dimensions, so a table 16 times larger has its nearest entry only
+# 16^(1/6) = 1.6 times closer; on random 7-joint arms (benchmarks/ik.py) that took the pose solve rate at
+# 5 ms from 94.6 % to 98.3 % (random_5) and 97.9 % to 99.0 % (random_3) against 1024 rows. The lookup then
+# costs about 0.1 ms at a target's first restart; the table is built in one batched forward kinematics.
+TABLE_SIZE = 16384
+BALL_TABLE_SIZE = 1024  # with ball joints, whose kernel runs row by row (its rotation-vector terms branch)
+BATCH_ROWS = 1024  # the rows ``solve_many`` looks in
 NEAREST = 32  # restarts taken from the table, before random ones
 ROTATION_WEIGHT = 0.25  # [1/rad^2] against the position term [1/reach^2]
 _TABLE_SEED = 20240
@@ -35,19 +43,29 @@ class Table:
     """A chain's lookup table of configurations and their tip poses."""
 
     q: NDArray[np.float64]  # configurations, shape (M, n)
-    features: NDArray[np.float64]  # per tip (p_BE [m], R_BE row-major, |p_BE|^2 [m^2]), shape (tips, M, 13)
+    # per tip and configuration (p_BE [m], R_BE row-major, |p_BE|^2 [m^2]), shape (tips, 13, M): one contiguous
+    # row per feature, in single precision (the order of the distances needs no more; the lookup is half the time)
+    features: NDArray[np.float32]
     reach: float  # largest |p_BE| in the table [m] (a length scale for the distance)
 
 
 def build(chain: Chain) -> Table:
     """The chain's table (a few milliseconds: a ``controller.ik.Solver`` builds it once and keeps it)."""
     rng = np.random.default_rng(_TABLE_SEED)
-    q = chain.random(rng, TABLE_SIZE)
-    poses = np.array([chain.kernel_fk(row) for row in q.tolist()]).transpose(1, 0, 2)  # (tips, M, 12)
+    if any(j.kind is JointKind.BALL for j in chain.joints):
+        q = chain.random(rng, BALL_TABLE_SIZE)
+        poses = np.array([chain.kernel_fk(row) for row in q.tolist()]).transpose(1, 0, 2)  # (tips, M, 12)
+    else:
+        q = chain.random(rng, TABLE_SIZE)
+        tips = chain.array_kernel("fk")(list(q.T))  # every row at once
+        poses = np.empty((len(tips), len(q), 12))
+        for t, entries in enumerate(tips):
+            for k, v in enumerate(entries):  # constant entries are floats: assignment broadcasts them
+                poses[t, :, k] = v
     p = poses[:, :, 9:]
     reach = float(np.max(np.linalg.norm(p, axis=2)))
     features = np.concatenate([p, poses[:, :, :9], np.einsum("tmi,tmi->tm", p, p)[:, :, None]], axis=2)
-    return Table(q, np.ascontiguousarray(features), reach if reach > 0.0 else 1.0)
+    return Table(q, np.ascontiguousarray(features.transpose(0, 2, 1), dtype=np.float32), reach if reach > 0.0 else 1.0)
 
 
 def nearest(table: Table, goals: Sequence[Goal]) -> list[list[float]]:
@@ -70,7 +88,7 @@ def nearest(table: Table, goals: Sequence[Goal]) -> list[list[float]]:
     else:
         w += [0.0] * 9
     w.append(k2)
-    d = table.features[g.tip] @ np.array(w)
+    d = np.array(w, dtype=np.float32) @ table.features[g.tip]
     k = min(NEAREST, len(d))
     idx = np.argpartition(d, k - 1)[:k]
     return table.q[idx[np.argsort(d[idx])]].tolist()
