@@ -34,7 +34,10 @@ TABLE_SIZE = 16384
 BALL_TABLE_SIZE = 1024  # with ball joints, whose kernel runs row by row (its rotation-vector terms branch)
 BATCH_ROWS = 1024  # the rows ``solve_many`` looks in
 NEAREST = 32  # restarts taken from the table, before random ones
-ROTATION_WEIGHT = 0.25  # [1/rad^2] against the position term [1/reach^2]
+# [1/rad^2] against the position term [1/reach^2]. With the 16,384-row table, pose targets on random 7-joint arms
+# (1000 each, 5 ms) needed fewer restarts at 0.05-0.1 than at 0.25 (random_5: 98.6 % at 0.25, 98.8-99.1 % at
+# 0.05-0.1; random_4: 98.3 %, 98.4-98.8 %); the shipped and Menagerie arms were the same at all three.
+ROTATION_WEIGHT = 0.1
 _TABLE_SEED = 20240
 
 
