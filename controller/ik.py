@@ -192,7 +192,7 @@ class Solver:
 
     @property
     def table(self) -> seeds.Table:
-        """The chain's restart lookup table (built on first use, a few milliseconds)."""
+        """The chain's restart lookup table (built on first use: 10-15 ms, ``controller.seeds.build``)."""
         if self._table is None:
             self._table = seeds.build(self.chain)
         return self._table

@@ -67,25 +67,33 @@ def compile_kernel(chain: Chain) -> Kernel:
     return chain.array_kernel("fkjac")
 
 
-def _evaluate(kernel: Kernel, tip: int, q: NDArray[np.float64]) -> tuple[NDArray, NDArray, NDArray]:
-    """R_BE (m, 3, 3), p_BE (m, 3) and the Jacobian (m, 6, n) of configurations q (m, n)."""
+def _evaluate(kernel: Kernel, tip: int, q: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
+    """The tip pose (12, m) (R_BE row-major, then p_BE: one contiguous row per entry) and the Jacobian
+    (m, 6, n) of configurations q (m, n)."""
     m, n = q.shape
     P, J = kernel(list(q.T))[tip]
-    pose = np.empty((m, 12))
+    pose = np.empty((12, m))
     for k, v in enumerate(P):  # the kernel's constant entries are floats: assignment broadcasts them
-        pose[:, k] = v
+        pose[k] = v
     jac = np.empty((m, 6, n))
     for r, row in enumerate(J):
         for k, v in enumerate(row):
             jac[:, r, k] = v
-    return pose[:, :9].reshape(m, 3, 3), pose[:, 9:], jac
+    return pose, jac
 
 
-def _log_rotation(M: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
-    """Rotation vectors (m, 3) [rad] and angles (m,) of rotation matrices (m, 3, 3) (``residuals.log_rotation``)."""
-    v = np.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]], axis=1)
-    s = 0.5 * np.linalg.norm(v, axis=1)
-    c = 0.5 * (np.trace(M, axis1=1, axis2=2) - 1.0)
+def _log_rotation(pose: NDArray[np.float64], G: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
+    """Rotation vectors (m, 3) [rad] and angles (m,) of R_BT R_BE^T (``residuals.log_rotation``), from the
+    tip poses ``pose`` (12, m) (``_evaluate``) and the target rotations G (3, 3, m), entry by entry over
+    all targets (no 3 x 3 products per target)."""
+    r = pose[:9]
+
+    def M(i: int, j: int) -> NDArray:  # (R_BT R_BE^T)_ij = sum_k G_ik R_jk
+        return G[i, 0] * r[3 * j] + G[i, 1] * r[3 * j + 1] + G[i, 2] * r[3 * j + 2]
+
+    v = np.stack([M(2, 1) - M(1, 2), M(0, 2) - M(2, 0), M(1, 0) - M(0, 1)], axis=1)
+    s = 0.5 * np.sqrt(np.einsum("mi,mi->m", v, v))
+    c = 0.5 * (M(0, 0) + M(1, 1) + M(2, 2) - 1.0)
     angle = np.arctan2(s, c)
     k = np.where(s < 1e-6, 0.5 + angle * angle / 12.0, 0.5 * angle / np.where(s < 1e-6, 1.0, s))
     w = v * k[:, None]
@@ -93,23 +101,27 @@ def _log_rotation(M: NDArray[np.float64]) -> tuple[NDArray, NDArray]:
     for i in np.flatnonzero(near_pi):  # rare: the axis from the symmetric part, as the scalar version does
         from armctl.controller.residuals import log_rotation
 
-        wx, wy, wz, a = log_rotation(*M[i].reshape(-1).tolist())
+        Mi = G[:, :, i] @ r[:, i].reshape(3, 3).T
+        wx, wy, wz, a = log_rotation(*Mi.reshape(-1).tolist())
         w[i], angle[i] = (wx, wy, wz), a
     return w, angle
 
 
-def _errors(mode: str, R: NDArray, p: NDArray, jac: NDArray, goal_p: NDArray, goal_r: NDArray | None,
+def _errors(mode: str, pose: NDArray, jac: NDArray, goal_p: NDArray, goal_r: NDArray | None,
             tool: NDArray) -> tuple[NDArray, NDArray, NDArray, NDArray]:  # fmt: skip
-    """Errors (m, k), rows (m, k, n), position error (m,) [m] and angle (m,) [rad] per target (``residuals``)."""
-    ep = goal_p - p
-    pe = np.linalg.norm(ep, axis=1)
+    """Errors (m, k), rows (m, k, n), position error (m,) [m] and angle (m,) [rad] per target (``residuals``),
+    of the tip poses ``pose`` (12, m); ``goal_r``: the target rotations (3, 3, m) (pose) or directions
+    (m, 3) (axis)."""
+    ep = goal_p - pose[9:].T
+    pe = np.sqrt(np.einsum("mi,mi->m", ep, ep))
     if mode == "position":
-        return ep, jac[:, :3], pe, np.zeros(len(p))
+        return ep, jac[:, :3], pe, np.zeros(len(ep))
     if mode == "pose":
-        w, angle = _log_rotation(goal_r @ np.transpose(R, (0, 2, 1)))  # R_BT R_BE^T, B-aligned
+        w, angle = _log_rotation(pose, goal_r)  # type: ignore[arg-type]  # R_BT R_BE^T, B-aligned
         return np.concatenate([ep, w], axis=1), jac, pe, angle
     # axis: the angle from the tool axis a to the direction d along u (a x d), and 0 along v = a x u
-    a = R @ tool
+    r = pose[:9]
+    a = np.stack([r[3 * i] * tool[0] + r[3 * i + 1] * tool[1] + r[3 * i + 2] * tool[2] for i in range(3)], axis=1)
     d = goal_r
     cross = np.cross(a, d)
     s = np.linalg.norm(cross, axis=1)
@@ -121,7 +133,7 @@ def _errors(mode: str, R: NDArray, p: NDArray, jac: NDArray, goal_p: NDArray, go
     Jw = jac[:, 3:]
     rows = np.concatenate([jac[:, :3], np.einsum("mi,min->mn", u, Jw)[:, None], np.einsum("mi,min->mn", v, Jw)[:, None]],
                           axis=1)  # fmt: skip
-    e = np.concatenate([ep, angle[:, None], np.zeros((len(p), 1))], axis=1)
+    e = np.concatenate([ep, angle[:, None], np.zeros((len(ep), 1))], axis=1)
     return e, rows, pe, angle
 
 
@@ -367,9 +379,13 @@ def _solve_chunk(chain: Chain, kernel: Kernel, lookup: seeds.Table, tip: int, mo
     slow = np.zeros(m, np.int64)
     cur = q.copy()
 
+    # the target rotations entry by entry, (3, 3, m) (``_log_rotation``); directions (m, 3) as they are
+    goals_r = np.ascontiguousarray(goal_r.transpose(1, 2, 0)) if mode == "pose" else goal_r  # type: ignore[union-attr]
+
     def evaluate(idx: NDArray, qs: NDArray) -> tuple[NDArray, ...]:
-        R, p, jac = _evaluate(kernel, tip, qs)
-        e, rows, pe, re = _errors(mode, R, p, jac, goal_p[idx], None if goal_r is None else goal_r[idx], tool)
+        pose, jac = _evaluate(kernel, tip, qs)
+        g = None if goals_r is None else (goals_r[:, :, idx] if mode == "pose" else goals_r[idx])
+        e, rows, pe, re = _errors(mode, pose, jac, goal_p[idx], g, tool)
         return e, rows, np.einsum("mk,mk->m", e, e), pe, re
 
     active = np.arange(m)

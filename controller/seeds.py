@@ -53,7 +53,7 @@ class Table:
 
 
 def build(chain: Chain) -> Table:
-    """The chain's table (a few milliseconds: a ``controller.ik.Solver`` builds it once and keeps it)."""
+    """The chain's table (10-15 ms; a ``controller.ik.Solver`` builds it once and keeps it)."""
     rng = np.random.default_rng(_TABLE_SEED)
     if any(j.kind is JointKind.BALL for j in chain.joints):
         q = chain.random(rng, BALL_TABLE_SIZE)
