@@ -131,3 +131,28 @@ def test_a_search_begun_at_a_later_attempt_is_that_attempt_of_the_whole_search()
         assert np.allclose(later.q, whole[i].q, atol=1e-12)
     with pytest.raises(ValueError, match="start_attempt must be at most max_restarts"):
         solve(chain, X[0], max_restarts=3, start_attempt=4)
+
+
+def test_the_batched_rotation_error_is_the_scalar_one_near_zero_and_near_half_a_turn() -> None:
+    """solve_many's pose error, written entry by entry over the targets, against ``residuals.log_rotation``
+    per target, for error rotations of every size, within 1e-9 rad of half a turn, and under 1e-5 rad."""
+    from armctl.controller.ik_batch import _log_rotation
+    from armctl.controller.residuals import log_rotation
+
+    rng = np.random.default_rng(0)
+
+    def rot(axis: np.ndarray, angle: float) -> np.ndarray:
+        x, y, z = axis / np.linalg.norm(axis)
+        k = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+        return np.eye(3) + np.sin(angle) * k + (1.0 - np.cos(angle)) * k @ k
+
+    angles = np.r_[rng.uniform(0.0, np.pi, 300), np.pi - 10.0 ** rng.uniform(-9, -3, 50), 10.0 ** rng.uniform(-9, -5, 50)]
+    m = len(angles)
+    R = np.array([rot(rng.standard_normal(3), rng.uniform(0.0, np.pi)) for _ in range(m)])  # the tip's
+    G = np.array([rot(rng.standard_normal(3), a) for a in angles]) @ R  # the targets: that far from the tip
+    pose = np.zeros((12, m))
+    pose[:9] = R.reshape(m, 9).T
+    w, angle = _log_rotation(pose, np.ascontiguousarray(G.transpose(1, 2, 0)))
+    ref = np.array([log_rotation(*(g @ r.T).reshape(-1).tolist()) for g, r in zip(G, R)])
+    assert np.allclose(angle, angles, atol=1e-9) and np.allclose(ref[:, 3], angle, atol=1e-12)
+    assert np.max(np.abs(w - ref[:, :3])) < 1e-9
