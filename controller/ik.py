@@ -280,7 +280,7 @@ class Solver:
             first_timeout = min(first_timeout, timeout)
         for name, v, least in (("max_iterations", max_iterations, 1), ("max_restarts", max_restarts, 0),
                                ("solutions", solutions, 1), ("start_attempt", start_attempt, 0)):  # fmt: skip
-            if not isinstance(v, int) or v < least:
+            if not isinstance(v, int) or isinstance(v, bool) or v < least:
                 raise ValueError(f"{name} must be an integer >= {least}; got {v!r}")
         if start_attempt > max_restarts:
             raise ValueError(f"start_attempt must be at most max_restarts ({max_restarts}); got {start_attempt}")
@@ -313,6 +313,10 @@ class Solver:
         near = None
         if restarts:
             near = seeds.nearest(table, goals)  # type: ignore[arg-type]
+            if restarts > len(near) + 1:  # the random starts the skipped restarts drew, drawn and dropped
+                rng = np.random.default_rng(seed) if rng is None else rng
+                for _ in range(restarts - len(near) - 1):
+                    chain.random(rng)
             q = restart_q(restarts)
         while True:
             att = descend(chain, data, evaluate, q, settings)
@@ -392,7 +396,7 @@ class Solver:
         chain = self.chain
         goal_p, goal_r, tool, seeds_q = ik_batch.parse(chain, targets, q0, mode, axis, tool_axis)
 
-        def one(i: int, start_attempt: int = 0) -> IKResult:
+        def one(i: int, start_attempt: int = 0, restarts: int = max_restarts) -> IKResult:
             """Target ``i`` by itself from attempt ``start_attempt`` (0: its seed; deterministic: no clock)."""
             if mode == "pose":
                 X = np.eye(4)
@@ -402,12 +406,19 @@ class Solver:
                 task = Task(goal_p[i], tip, mode, None if goal_r is None else goal_r[i], tool)  # type: ignore[arg-type]
             return self.solve([task], seeds_q[i], position_tolerance=position_tolerance, timeout=None,
                               orientation_tolerance=orientation_tolerance, max_iterations=max_iterations,
-                              max_restarts=max_restarts, start_attempt=start_attempt, seed=seed + i,
+                              max_restarts=restarts, start_attempt=start_attempt, seed=seed + i,
                               limits=limits)  # fmt: skip
 
-        def finish(i: int, attempt: int) -> tuple[np.ndarray, bool, float, float, int, int]:
-            r = one(i, attempt)
-            return np.asarray(r.q), r.success, r.position_error, r.orientation_error, r.iterations, r.restarts
+        def finish(i: int, attempts: int) -> tuple[np.ndarray, bool, float, float, int, int]:
+            """Target ``i`` after the batch made ``attempts`` of its attempts (the seed's and the first
+            restarts', from the first ``seeds.BATCH_ROWS`` rows of the table): what is left of the
+            restarts, from the whole table's nearest configurations on (its restart 1)."""
+            if attempts == 0:
+                r = one(i)
+                return np.asarray(r.q), r.success, r.position_error, r.orientation_error, r.iterations, r.restarts
+            r = one(i, 1, max(1, max_restarts - attempts + 1))
+            return (np.asarray(r.q), r.success, r.position_error, r.orientation_error, r.iterations,
+                    attempts - 1 + r.restarts)  # fmt: skip
 
         if any(j.kind is JointKind.BALL for j in chain.joints):  # rotation-vector terms branch per value
             out = [one(i) for i in range(len(goal_p))]

@@ -9,8 +9,9 @@ motion, coordinates it would carry past a limit pinned there and the step solved
 the step halved while the error grows, restarts from the chain's lookup table nearest to each target
 first, then random ones), run for all targets still searching in one batch per iteration: the chain's
 generated forward-kinematics-and-Jacobian kernel (``Chain.source``) is evaluated once over arrays of
-configurations instead of once per target over floats, and the normal equations of every target are
-solved in one ``numpy.linalg.solve``.
+configurations instead of once per target over floats, and the damped systems of all targets are
+solved together (``_damped_step``: in closed form, by a Cholesky factorisation over arrays of targets,
+or by one batched LAPACK solve). The last few targets still searching go to ``ik.solve`` one by one.
 
 Chains with ball joints (whose rotation-vector terms branch per value) are solved target by target
 with ``ik.solve`` instead (by ``controller.ik.Solver.solve_many``).
@@ -304,9 +305,10 @@ def solve_batch(chain: Chain, kernel: Kernel, table: seeds.Table, max_step: NDAr
                 finish: Finish | None = None) -> BatchResult:  # fmt: skip
     """The vectorised solve of the arrays ``parse`` returns, in chunks of ``_CHUNK`` targets, with
     the chain's batched ``kernel``, lookup ``table`` and largest step per coordinate ``max_step``
-    (a chain without ball joints). ``finish(i, attempt)``, if given, solves target ``i`` by itself once
-    no more than ``TAIL`` of a chunk are still searching, beginning again at the attempt it was making
-    (0: its seed; k: its k-th restart)."""
+    (a chain without ball joints). ``finish(i, attempts)``, if given, solves target ``i`` by itself once
+    no more than ``TAIL`` of a chunk are still searching: ``attempts`` is the number of attempts the
+    batch finished (the one it was making is given up), and ``finish`` spends what is left of
+    ``max_restarts`` on the whole lookup table's nearest configurations and then random ones."""
     M, n = len(goal_p), chain.n
     lower, upper = chain.lower.copy(), chain.upper.copy()
     if limits is not None:
@@ -328,12 +330,12 @@ def solve_batch(chain: Chain, kernel: Kernel, table: seeds.Table, max_step: NDAr
             g = a + int(i)
             q_out[g], results[0][g], results[1][g], results[2][g], its, results[4][g] = finish(
                 g, int(results[4][g]))  # type: ignore[misc]
-            results[3][g] += its
+            results[3][g] += its  # the batch's iterations stay counted: they were made
     return BatchResult(q_out, *results)  # type: ignore[arg-type]
 
 
-#: ``finish(i, attempt) -> (q, success, position_error, orientation_error, iterations, restarts)``, restarts
-#: counted from the seed
+#: ``finish(i, attempts) -> (q, success, position_error, orientation_error, iterations, restarts)``, restarts
+#: counted from the seed (the batch's included)
 Finish = Callable[[int, int], tuple[NDArray, bool, float, float, int, int]]
 
 
@@ -428,18 +430,26 @@ def _solve_chunk(chain: Chain, kernel: Kernel, lookup: seeds.Table, tip: int, mo
         # one damped least-squares iteration for every target still searching
         lam = MU * cost + max(LAMBDA0, 1e-12)
         dq = _damped_step(rows, e, lam)
-        scale = np.max(np.abs(dq) / max_step, axis=1)
-        alpha = np.where(scale > 1.0, 1.0 / np.maximum(scale, 1e-300), 1.0)
-        for _ in range(ACTIVE_ROUNDS - 1):  # pin the coordinates the step carries past a limit, solve again
+        # Coordinates the step carries past a limit are pinned there (for the rest of the iteration, as
+        # ``descent.descend`` keeps its frozen set) and the step solved again for the others.
+        frozen = np.zeros(dq.shape, bool)
+        fixed = np.zeros(dq.shape)  # the pinned coordinates' steps
+        for rnd in range(ACTIVE_ROUNDS):
+            scale = np.max(np.abs(dq) / max_step, axis=1)
+            alpha = np.where(scale > 1.0, 1.0 / np.maximum(scale, 1e-300), 1.0)
+            if rnd == ACTIVE_ROUNDS - 1:
+                break
             y = cur + alpha[:, None] * dq
-            hit = (y < lower) | (y > upper)
+            hit = ((y < lower) | (y > upper)) & ~frozen
             h = np.flatnonzero(hit.any(axis=1))  # only these targets' steps change
             if not h.size:
                 break
-            hit, a_h, cur_h, rows_h = hit[h], alpha[h, None], cur[h], rows[h]
-            dq_pin = np.where(hit, (np.where(y[h] < lower, lower, upper) - cur_h) / a_h, 0.0)
-            e_free = e[h] - np.einsum("mkn,mn->mk", rows_h, dq_pin)
-            dq[h] = np.where(hit, dq_pin, _damped_step(rows_h * ~hit[:, None, :], e_free, lam[h]))
+            hit_h = hit[h]
+            fixed[h] = np.where(hit_h, (np.where(y[h] < lower, lower, upper) - cur[h]) / alpha[h, None], fixed[h])
+            frozen[h] |= hit_h
+            fz, fx, rows_h = frozen[h], fixed[h], rows[h]
+            e_free = e[h] - np.einsum("mkn,mn->mk", rows_h, np.where(fz, fx, 0.0))
+            dq[h] = np.where(fz, fx, _damped_step(rows_h * ~fz[:, None, :], e_free, lam[h]))
         it[active] += 1
         iterations[active] += 1
         # halve the step while the cost grows (``HALVINGS`` times); no descent ends the attempt

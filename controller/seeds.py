@@ -3,8 +3,8 @@
 When the descent from the caller's seed fails, the solver restarts from
 configurations whose tip is near the target: once per chain (``build``; a
 ``controller.ik.Solver`` builds it before its clock starts and keeps it)
-``TABLE_SIZE`` configurations are drawn within the limits from a fixed
-RNG and their tip poses stored; for a target, the ``NEAREST`` of them closest in
+``TABLE_SIZE`` configurations (``BALL_TABLE_SIZE`` with ball joints) are drawn
+within the limits from a fixed RNG and their tip poses stored; for a target, the ``NEAREST`` of them closest in
 task space come first, nearest first. ``solve_many`` looks in the first
 ``BATCH_ROWS`` only (its distances are one matrix of targets by rows). The distance adds the squared position
 error relative to the chain's reach and, in modes "pose" and "axis", a
@@ -24,7 +24,7 @@ from armctl.controller.chain_model import JointKind
 from armctl.controller.kinematics import Chain
 from armctl.controller.residuals import Goal
 
-__all__ = ["BATCH_ROWS", "NEAREST", "ROTATION_WEIGHT", "TABLE_SIZE", "Table", "build", "nearest"]
+__all__ = ["BALL_TABLE_SIZE", "BATCH_ROWS", "NEAREST", "ROTATION_WEIGHT", "TABLE_SIZE", "Table", "build", "nearest"]
 
 # Configurations per chain. A pose has 6 dimensions, so a table 16 times larger has its nearest entry only
 # 16^(1/6) = 1.6 times closer; on random 7-joint arms (benchmarks/ik.py) that took the pose solve rate at

@@ -53,6 +53,28 @@ def test_solve_many_gives_what_solve_gives_target_for_target_near_the_seed() -> 
     assert np.median(gap) < 1e-4 and np.mean(gap < 1e-3) > 0.95, np.sort(gap)[-5:]
 
 
+def test_solve_many_gives_what_solve_gives_where_the_answers_lie_on_a_limit() -> None:
+    """Narrowed limits with the shoulder's answer on one of them: the batch pins coordinates at limits as
+    ``solve`` does (each pin kept for the rest of the iteration), so the two descend to the same q."""
+    path, tip, base, _ = shipped("so101")
+    chain = Chain.from_mjcf(path, tip, base)
+    mid, half = 0.5 * (chain.lower + chain.upper), 0.5 * (chain.upper - chain.lower)
+    lo, hi = mid - 0.4 * half, mid + 0.4 * half
+    rng = np.random.default_rng(1)
+    q = lo + rng.random((300, chain.n)) * (hi - lo)
+    q[:, 1] = np.where(rng.random(300) < 0.5, lo[1], hi[1])
+    targets = np.array([chain.fk(x)[:3, 3] for x in q])
+    q0 = np.clip(q + rng.normal(0.0, 0.3, q.shape), lo, hi)
+    kw = {"mode": "position", "max_restarts": 0, "limits": (lo, hi), "position_tolerance": 1e-6}
+    many = solve_many(chain, targets, q0, **kw)
+    one = [solve(chain, t, q0[i], timeout=None, **kw) for i, t in enumerate(targets)]
+    both = many.success & np.array([r.success for r in one])
+    assert both.mean() > 0.95
+    gap = np.max(np.abs(many.q[both] - np.array([r.q for r in one])[both]), axis=1)
+    assert np.mean(gap < 1e-6) >= 0.99, np.sort(gap)[-5:]
+    assert np.all((many.q >= lo - 1e-12) & (many.q <= hi + 1e-12))
+
+
 def test_an_unreachable_target_gives_the_closest_configuration_and_no_success() -> None:
     path, tip, base, _ = shipped("so101")
     chain = Chain.from_mjcf(path, tip, base)
@@ -94,8 +116,11 @@ def test_bad_input_is_named(kwargs: dict, words: str) -> None:
 @pytest.mark.parametrize(("k", "n"), [(3, 5), (6, 5), (5, 5), (6, 6), (6, 7), (6, 4)])
 @pytest.mark.parametrize("m", [40, 1500])  # under and over CHOLESKY_MIN: LAPACK, and the factorisation over arrays
 def test_the_damped_step_solves_its_normal_equations(k: int, n: int, m: int) -> None:
-    """(J^T J + lam I) dq = J^T e to round-off for every target (backward error), also where J is rank
-    deficient and the damping all but nothing; where J has full rank, the SVD's answer to 1e-9."""
+    """(J^T J + lam I) dq = J^T e to round-off for every target (backward error), also where two columns
+    of J are the same (a rank-deficient J^T J) and the damping all but nothing; where J has full rank,
+    the SVD's answer to 1e-9. (Rows that are the same make J J^T singular: with fewer rows than joints,
+    at a damping of 1e-12, that step is good to about 1e-3 only; the solver's
+    damping grows with the squared error, so such steps come only next to a solution.)"""
     from armctl.controller.ik_batch import _damped_step
 
     rng = np.random.default_rng(k * 100 + n + m)
@@ -114,23 +139,34 @@ def test_the_damped_step_solves_its_normal_equations(k: int, n: int, m: int) -> 
     assert np.allclose(dq[m // 5:], ref, rtol=1e-9, atol=1e-9 * np.abs(ref).max())
 
 
-def test_a_search_begun_at_a_later_attempt_is_that_attempt_of_the_whole_search() -> None:
-    """start_attempt=k starts at restart k (the lookup table's k-th nearest configuration) with the
-    attempts before it counted as made: the same answer as the whole search, in fewer iterations."""
+def test_a_search_begun_at_a_later_attempt_is_that_attempt_of_the_whole_search(tmp_path) -> None:
+    """start_attempt=k starts at restart k (the lookup table's k-th nearest configuration, past the table
+    the random start the whole search would draw) with the attempts before it counted as made: the same
+    answer as the whole search, in fewer iterations."""
+    from armctl.controller.seeds import NEAREST
+    from armctl.models.random_arm import random_arm
+
     path, tip, base, _ = shipped("so101")
-    chain = Chain.from_mjcf(path, tip, base)
-    _, X = reachable(chain, 200, seed=11)
-    kw = {"mode": "pose", "position_tolerance": TOL, "orientation_tolerance": TOL, "timeout": None}
-    whole = [solve(chain, x, **kw) for x in X]
-    picked = [i for i, r in enumerate(whole) if r.success and 2 <= r.restarts <= 20][:5]
-    assert picked, "no target of the sample needed a few restarts"
-    for i in picked:
-        later = solve(chain, X[i], start_attempt=whole[i].restarts, **kw)
-        assert later.success and later.restarts == whole[i].restarts
-        assert later.iterations < whole[i].iterations
-        assert np.allclose(later.q, whole[i].q, atol=1e-12)
-    with pytest.raises(ValueError, match="start_attempt must be at most max_restarts"):
-        solve(chain, X[0], max_restarts=3, start_attempt=4)
+    so101 = Chain.from_mjcf(path, tip, base)
+    (tmp_path / "random_5.xml").write_text(random_arm(5), encoding="utf-8")
+    arm5 = Chain.from_mjcf(tmp_path / "random_5.xml", "tip")
+    kw = {"mode": "pose", "position_tolerance": TOL, "orientation_tolerance": TOL, "timeout": None, "max_restarts": 100}
+    cases = []
+    for chain, n, seed in ((so101, 200, 11), (arm5, 400, 0)):
+        X = np.array([chain.fk(q) for q in chain.random(np.random.default_rng(seed), n)])
+        whole = [solve(chain, x, **kw) for x in X]
+        table = [i for i, r in enumerate(whole) if r.success and 2 <= r.restarts <= NEAREST][:3]
+        past = [i for i, r in enumerate(whole) if r.success and r.restarts > NEAREST + 1][:2]
+        cases += [(chain, X[i], whole[i]) for i in table + past]
+        assert table and (chain is so101 or past), "no target of the sample needed those restarts"
+    for chain, x, whole in cases:
+        later = solve(chain, x, start_attempt=whole.restarts, **kw)
+        assert later.success and later.restarts == whole.restarts
+        assert later.iterations < whole.iterations
+        assert np.allclose(later.q, whole.q, atol=1e-12)
+    for bad in (4, True, -1):
+        with pytest.raises(ValueError, match="start_attempt must be"):
+            solve(so101, cases[0][1], max_restarts=3, start_attempt=bad)
 
 
 def test_the_batched_rotation_error_is_the_scalar_one_near_zero_and_near_half_a_turn() -> None:
