@@ -429,10 +429,11 @@ class Solver:
             )  # fmt: skip
         if self._batch_kernel is None:
             self._batch_kernel = ik_batch.compile_kernel(chain)
-        return ik_batch.solve_batch(chain, self._batch_kernel, self.table, np.array(self.data.max_step),
-                                    chain.tip_index(tip) if tip is not None else 0, mode, goal_p, goal_r, tool, seeds_q,
-                                    limits, position_tolerance, orientation_tolerance, max_iterations, max_restarts,
-                                    seed, finish)  # fmt: skip
+        with one_blas_thread():
+            return ik_batch.solve_batch(chain, self._batch_kernel, self.table, np.array(self.data.max_step),
+                                        chain.tip_index(tip) if tip is not None else 0, mode, goal_p, goal_r, tool,
+                                        seeds_q, limits, position_tolerance, orientation_tolerance, max_iterations,
+                                        max_restarts, seed, finish)  # fmt: skip
 
 
 def _goals(chain: Chain, target: ArrayLike | Task | Sequence[Task], mode: Mode | None, axis: ArrayLike | None,
@@ -459,6 +460,24 @@ def solver(chain: Chain) -> Solver:
 def solve(chain: Chain, target: ArrayLike | Task | Sequence[Task], q0: ArrayLike | None = None, **options: Any) -> IKResult:
     """``Solver(chain).solve(target, q0, **options)``, keeping the chain's Solver: see ``Solver.solve``."""
     return solver(chain).solve(target, q0, **options)
+
+
+@functools.cache
+def _blas_threads() -> Any:
+    """The process's BLAS thread pools (``threadpoolctl``; found once, about 0.5 ms)."""
+    from threadpoolctl import ThreadpoolController
+
+    return ThreadpoolController()
+
+
+def one_blas_thread() -> Any:
+    """A context in which BLAS runs on one thread (and after which it runs as before).
+
+    ``solve_many``'s matrix products are small; OpenBLAS splits them over the cores and its threads
+    spin while they wait, so with another core busy a second thread cost 35-50 % of the rate (UR5e
+    position, 10,000 targets: 35,600-51,200 against 76,800-78,500 solves/s with one thread, a spinning
+    process beside it; on an idle machine the same either way). 15 us per use."""
+    return _blas_threads().limit(limits=1, user_api="blas")
 
 
 def solve_many(chain: Chain, targets: ArrayLike, q0: ArrayLike | None = None, **options: Any) -> ik_batch.BatchResult:

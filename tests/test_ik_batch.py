@@ -192,3 +192,32 @@ def test_the_batched_rotation_error_is_the_scalar_one_near_zero_and_near_half_a_
     ref = np.array([log_rotation(*(g @ r.T).reshape(-1).tolist()) for g, r in zip(G, R)])
     assert np.allclose(angle, angles, atol=1e-9) and np.allclose(ref[:, 3], angle, atol=1e-12)
     assert np.max(np.abs(w - ref[:, :3])) < 1e-9
+
+
+def test_solve_many_runs_blas_on_one_thread_and_gives_the_threads_back(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Inside the batch BLAS has one thread (its spinning threads cost a third of the rate when another
+    core is busy); after it, the process's setting is as it was."""
+    from threadpoolctl import threadpool_info
+
+    from armctl.controller import ik_batch
+
+    def blas_threads() -> list[int]:
+        return [p["num_threads"] for p in threadpool_info() if p["user_api"] == "blas"]
+
+    seen: list[list[int]] = []
+    original = ik_batch.solve_batch
+
+    def spy(*args: object, **kwargs: object) -> object:
+        seen.append(blas_threads())
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(ik_batch, "solve_batch", spy)
+    path, tip, base, _ = shipped("so101")
+    chain = Chain.from_mjcf(path, tip, base)
+    before = blas_threads()
+    if not before:
+        pytest.skip("numpy's BLAS has no thread pool threadpoolctl knows")
+    r = solve_many(chain, np.array([[0.2, 0.0, 0.15], [0.22, 0.05, 0.1]]), mode="position")
+    assert r.success.all()
+    assert seen and all(n == 1 for n in seen[0]), seen
+    assert blas_threads() == before
