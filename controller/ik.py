@@ -413,12 +413,9 @@ class Solver:
             """Target ``i`` after the batch made ``attempts`` of its attempts (the seed's and the first
             restarts', from the first ``seeds.BATCH_ROWS`` rows of the table): what is left of the
             restarts, from the whole table's nearest configurations on (its restart 1)."""
-            if attempts == 0:
-                r = one(i)
-                return np.asarray(r.q), r.success, r.position_error, r.orientation_error, r.iterations, r.restarts
-            r = one(i, 1, max(1, max_restarts - attempts + 1))
-            return (np.asarray(r.q), r.success, r.position_error, r.orientation_error, r.iterations,
-                    attempts - 1 + r.restarts)  # fmt: skip
+            r = one(i) if attempts == 0 else one(i, 1, max(1, max_restarts - attempts + 1))
+            restarts = r.restarts if attempts == 0 else attempts - 1 + r.restarts
+            return np.asarray(r.q), r.success, r.position_error, r.orientation_error, r.iterations, restarts
 
         if any(j.kind is JointKind.BALL for j in chain.joints):  # rotation-vector terms branch per value
             out = [one(i) for i in range(len(goal_p))]

@@ -358,6 +358,12 @@ def _table_seeds(table: seeds.Table, tip: int, mode: str, goal_p: NDArray, goal_
     return table.q[np.take_along_axis(idx, order, axis=1)]
 
 
+def _step_scale(dq: NDArray, max_step: NDArray) -> NDArray:
+    """Per target the factor (<= 1) that keeps its step ``dq`` within the largest motion per coordinate."""
+    scale = np.max(np.abs(dq) / max_step, axis=1)
+    return np.where(scale > 1.0, 1.0 / np.maximum(scale, 1e-300), 1.0)
+
+
 def _random(chain: Chain, lower: NDArray, upper: NDArray, rng: np.random.Generator, m: int) -> NDArray:
     lo = np.where(np.isfinite(lower), lower, np.where([j.kind is JointKind.HINGE for j in chain.joints], -_FREE_HINGE, -_FREE_SLIDE))
     hi = np.where(np.isfinite(upper), upper, np.where([j.kind is JointKind.HINGE for j in chain.joints], _FREE_HINGE, _FREE_SLIDE))
@@ -434,11 +440,8 @@ def _solve_chunk(chain: Chain, kernel: Kernel, lookup: seeds.Table, tip: int, mo
         # ``descent.descend`` keeps its frozen set) and the step solved again for the others.
         frozen = np.zeros(dq.shape, bool)
         fixed = np.zeros(dq.shape)  # the pinned coordinates' steps
-        for rnd in range(ACTIVE_ROUNDS):
-            scale = np.max(np.abs(dq) / max_step, axis=1)
-            alpha = np.where(scale > 1.0, 1.0 / np.maximum(scale, 1e-300), 1.0)
-            if rnd == ACTIVE_ROUNDS - 1:
-                break
+        alpha = _step_scale(dq, max_step)
+        for _ in range(ACTIVE_ROUNDS - 1):
             y = cur + alpha[:, None] * dq
             hit = ((y < lower) | (y > upper)) & ~frozen
             h = np.flatnonzero(hit.any(axis=1))  # only these targets' steps change
@@ -450,6 +453,7 @@ def _solve_chunk(chain: Chain, kernel: Kernel, lookup: seeds.Table, tip: int, mo
             fz, fx, rows_h = frozen[h], fixed[h], rows[h]
             e_free = e[h] - np.einsum("mkn,mn->mk", rows_h, np.where(fz, fx, 0.0))
             dq[h] = np.where(fz, fx, _damped_step(rows_h * ~fz[:, None, :], e_free, lam[h]))
+            alpha[h] = _step_scale(dq[h], max_step)
         it[active] += 1
         iterations[active] += 1
         # halve the step while the cost grows (``HALVINGS`` times); no descent ends the attempt
