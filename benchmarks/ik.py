@@ -204,6 +204,17 @@ def run_batch(problem: Problem, targets: TargetSet, mode: Mode, workers: int = 2
 # report
 # ---------------------------------------------------------------------------
 
+def armctl_attempts() -> str:
+    """How armctl's solves run here: "compiled (numba X)" with the extra armctl[fast], else "interpreted"."""
+    from armctl.controller import ik
+
+    if ik.compiled_attempts() is None:
+        return "interpreted"
+    import numba
+
+    return f"compiled (numba {numba.__version__})"
+
+
 def machine_info() -> dict[str, Any]:
     """CPU, cores, load, Python, library versions, date and the checkout's commit."""
     cpu = platform.processor() or platform.machine()
@@ -223,7 +234,7 @@ def machine_info() -> dict[str, Any]:
     return {
         "cpu": cpu, "cores": os.cpu_count(), "load_average": load,
         "python": platform.python_version(), "platform": platform.platform(),
-        "versions": peers.versions(), "commit": commit,
+        "versions": peers.versions(), "commit": commit, "armctl_attempts": armctl_attempts(),
         "date": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
     }
 
@@ -474,6 +485,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"machine: {info['cpu']}, {info['cores']} cores, load {info['load_average']}, "
               f"Python {info['python']}, {info['date']}, commit {info['commit']}")
         print("versions: " + ", ".join(f"{k} {v}" for k, v in info["versions"].items()))
+        print(f"armctl attempts: {info['armctl_attempts']}")
         print(f"protocol: N={args.n} uniform samples in the joint limits (seed {args.seed}), "
               f"start{'s' if len(starts) > 1 else ''} {' and '.join(starts)} (mid = middle of the ranges, "
               f"home = the model's home keyframe, clipped into the limits), "

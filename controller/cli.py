@@ -28,6 +28,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 from armctl.controller import (  # noqa: E402 (after the thread setting)
     cli_calibrate,
+    ik,
     cli_common,
     cli_follow,
     cli_jog,
@@ -128,6 +129,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if argv[:1] == ["sim-bus"]:
         return sim_bus(argv[1:])
     args = build_parser().parse_args(argv)
+    # Each command solves a few targets (or a few per tick): the interpreter's attempts are fast
+    # enough, and loading armctl[fast]'s machine code would add about 0.5 s to every start
+    # (ARMCTL_COMPILED=1 asks for it all the same).
+    ik.prefer_compiled(False)
     if hasattr(args, "arm"):
         args.arm_given = args.arm or args.global_arm  # on the command line (a program's [arms] refuses it)
         args.arm = args.arm or args.global_arm or os.environ.get("ARMCTL_ARM") or "so101"

@@ -44,9 +44,11 @@ import enum
 import functools
 import inspect
 import math
+import os
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from types import ModuleType
 from typing import Any, Literal
 
 import mujoco
@@ -61,7 +63,7 @@ from armctl.controller.chain_model import JointKind
 from armctl.controller.kinematics import Chain
 from armctl.controller.residuals import Evaluation, Goal, evaluator
 
-__all__ = ["IKResult", "Mode", "Solver", "StopReason", "Task", "TwoLinkSolution", "solve", "solve_many", "solve_two_link", "solver"]
+__all__ = ["IKResult", "Mode", "Solver", "StopReason", "Task", "TwoLinkSolution", "solve", "solve_many", "solve_two_link", "solver", "compiled_attempts", "prefer_compiled"]
 
 Mode = Literal["pose", "position", "axis"]
 _TOOL_AXIS = (0.0, 0.0, 1.0)  # the default tool axis [tip frame]
@@ -186,6 +188,7 @@ class Solver:
         self._kernels: dict[tuple[int, str], Callable[..., Evaluation]] = {}
         self._table: seeds.Table | None = None
         self._batch_kernel: ik_batch.Kernel | None = None
+        self._compiled: dict[int, Any] = {}  # per tip: controller.ik_compiled.Compiled
 
     def __repr__(self) -> str:
         return f"Solver({self.chain!r})"
@@ -290,12 +293,24 @@ class Solver:
             if qpos is not None:
                 mjdata.qpos[:] = vector(qpos, (chain.model.nq,), "qpos")
         table = self.table if max_restarts > 0 else None  # built outside the time budget
+        fast = compiled_attempts()  # loaded (the first time) outside the time budget too
+        select = None if fast is None else fast.nearest
+        if fast is not None and fast.applies(chain, goals):
+            tip = goals[0].tip
+            if tip not in self._compiled:
+                self._compiled[tip] = fast.Compiled(chain, tip)
+            run = self._compiled[tip].bind(goals[0], data)
+        else:
+            evaluate = evaluator(chain, goals, self._kernels)
+
+            def run(q: list[float], s: Settings, polish: bool = False) -> Attempt:
+                return descend(chain, data, evaluate, q, s, polish)
+
         start = clock()
         # the search stops early enough to leave the polish of the closest configuration its share
         settings = Settings(position_tolerance, orientation_tolerance, max_iterations, rest_q, rest_gain,
                             None if timeout is None else start + (1.0 - _POLISH_SHARE) * timeout, clock)  # fmt: skip
         first_deadline = None if first_timeout is None else start + (1.0 - _POLISH_SHARE) * first_timeout
-        evaluate = evaluator(chain, goals, self._kernels)
         rng = seed if isinstance(seed, np.random.Generator) else None  # made on the first random restart
 
         def restart_q(k: int) -> list[float]:
@@ -312,14 +327,14 @@ class Solver:
         iterations, restarts, q = 0, start_attempt, seed_q
         near = None
         if restarts:
-            near = seeds.nearest(table, goals)  # type: ignore[arg-type]
+            near = seeds.nearest(table, goals, select)  # type: ignore[arg-type]
             if restarts > len(near) + 1:  # the random starts the skipped restarts drew, drawn and dropped
                 rng = np.random.default_rng(seed) if rng is None else rng
                 for _ in range(restarts - len(near) - 1):
                     chain.random(rng)
             q = restart_q(restarts)
         while True:
-            att = descend(chain, data, evaluate, q, settings)
+            att = run(q, settings)
             iterations += att.iterations
             if att.converged:
                 att = Attempt(near_seed(data, att.q, seed_q), att.cost, att.position_error,
@@ -339,7 +354,7 @@ class Solver:
                 break
             restarts += 1
             if near is None:
-                near = seeds.nearest(table, goals)  # type: ignore[arg-type]
+                near = seeds.nearest(table, goals, select)  # type: ignore[arg-type]
             q = restart_q(restarts)
         if found:
             _, att, hits = min(found, key=lambda f: f[0])
@@ -352,7 +367,7 @@ class Solver:
             # max_iterations and the rest of the budget: a caller wants the right distance, in time).
             budget = timeout if first_timeout is None else first_timeout
             polish = dataclasses.replace(settings, deadline=None if budget is None else start + budget)
-            polished = descend(chain, data, evaluate, att.q, polish, polish=True)
+            polished = run(att.q, polish, polish=True)
             iterations += polished.iterations
             if polished.cost < att.cost:
                 polished_hits = collisions(chain, data, mjdata, polished.q) if mjdata is not None else ()
@@ -459,7 +474,33 @@ def solve(chain: Chain, target: ArrayLike | Task | Sequence[Task], q0: ArrayLike
     return solver(chain).solve(target, q0, **options)
 
 
-@functools.cache
+_compiled: dict[str, Any] = {"prefer": True}  # the process's default, and the module once imported
+
+
+def prefer_compiled(on: bool) -> None:
+    """Set the process's default for ``compiled_attempts`` (True unless set; ``ARMCTL_COMPILED`` in
+    the environment overrides it). armctl's command line sets False: its commands solve a few
+    targets each, and loading the machine code (about 0.5 s a process) would cost more than it saves."""
+    _compiled["prefer"] = bool(on)
+
+
+def compiled_attempts() -> ModuleType | None:
+    """``controller.ik_compiled`` (each attempt in machine code, ten or more times faster) when the
+    extra ``armctl[fast]`` (numba) is installed and wanted: ``ARMCTL_COMPILED`` "1" or "0" in the
+    environment, else ``prefer_compiled``'s setting; None otherwise, and ``solve`` runs its attempts
+    in the interpreter. Imported on the first solve that wants it, once per process."""
+    env = os.environ.get("ARMCTL_COMPILED")
+    if not (env == "1" if env in ("0", "1") else _compiled["prefer"]):
+        return None
+    if "module" not in _compiled:
+        try:
+            from armctl.controller import ik_compiled
+        except ImportError:  # not installed (or numba unusable with this numpy)
+            ik_compiled = None  # type: ignore[assignment]
+        _compiled["module"] = ik_compiled
+    return _compiled["module"]
+
+
 def _blas_threads() -> Any:
     """The process's BLAS thread pools (``threadpoolctl``; found once, about 0.5 ms)."""
     from threadpoolctl import ThreadpoolController

@@ -14,7 +14,7 @@ rotation term (2 (1 - cos angle) ~ angle^2 [rad^2]) weighted by
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -71,9 +71,12 @@ def build(chain: Chain) -> Table:
     return Table(q, np.ascontiguousarray(features.transpose(0, 2, 1), dtype=np.float32), reach if reach > 0.0 else 1.0)
 
 
-def nearest(table: Table, goals: Sequence[Goal]) -> list[list[float]]:
+def nearest(table: Table, goals: Sequence[Goal],
+            select: Callable[[NDArray[np.float32], NDArray[np.float32], int], NDArray[np.int64]] | None = None,
+            ) -> list[list[float]]:  # fmt: skip
     """The table's configurations nearest to the goal in task space, nearest first (none for
-    several goals)."""
+    several goals). ``select(w, features, k)``: the indices of the k smallest ``w @ features``,
+    smallest first (default numpy's; ``controller.ik_compiled`` has a compiled one)."""
     if len(goals) != 1:
         return []
     g = goals[0]
@@ -91,7 +94,10 @@ def nearest(table: Table, goals: Sequence[Goal]) -> list[list[float]]:
     else:
         w += [0.0] * 9
     w.append(k2)
-    d = np.array(w, dtype=np.float32) @ table.features[g.tip]
-    k = min(NEAREST, len(d))
+    features = table.features[g.tip]
+    k = min(NEAREST, features.shape[1])
+    if select is not None:
+        return table.q[select(np.array(w, dtype=np.float32), features, k)].tolist()
+    d = np.array(w, dtype=np.float32) @ features
     idx = np.argpartition(d, k - 1)[:k]
     return table.q[idx[np.argsort(d[idx])]].tolist()
