@@ -131,8 +131,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     # Each command solves a few targets (or a few per tick): the interpreter's attempts are fast
     # enough, and loading armctl[fast]'s machine code would add about 0.5 s to every start
-    # (ARMCTL_COMPILED=1 asks for it all the same).
-    ik.prefer_compiled(False)
+    # (ARMCTL_COMPILED=1 asks for it all the same). Given back after, for a caller in the same process.
+    previous = ik.prefer_compiled(False)
+    try:
+        return _run(args)
+    finally:
+        ik.prefer_compiled(previous)
+
+
+def _run(args: argparse.Namespace) -> int:
     if hasattr(args, "arm"):
         args.arm_given = args.arm or args.global_arm  # on the command line (a program's [arms] refuses it)
         args.arm = args.arm or args.global_arm or os.environ.get("ARMCTL_ARM") or "so101"

@@ -23,10 +23,17 @@ targets and errors are expressed in B (= W for a chain without a base).
   restart/time budget is spent; the result is a value, also when nothing
   converged.
 
+  With the optional extra ``armctl[fast]`` (numba) each attempt of a one-goal,
+  unweighted solve on a chain of hinges and slides runs in machine code
+  (``controller.ik_compiled``: the same method, step for step), ten or more
+  times faster; ``compiled_attempts`` says whether it is in use (the library's
+  default where installed, not the command line's: ``prefer_compiled``;
+  ``ARMCTL_COMPILED=0/1`` overrides both).
+
 State: a ``Solver`` per chain (like mink's ``Configuration``) owns what the
 solver builds once per chain and keeps: the limits in float form
-(``controller.ik_limits``), the generated residual kernels, the restart table
-and the batched kernel of ``solve_many``. ``solve(chain, ...)`` and
+(``controller.ik_limits``), the generated residual kernels, the restart table,
+the batched kernel of ``solve_many`` and the compiled attempts' chain arrays. ``solve(chain, ...)`` and
 ``solve_many(chain, ...)`` are the one-call forms: they keep the Solvers of the
 last ``_CACHED`` chains (a bounded cache: a Solver refers to its chain, so a
 weak-keyed one would keep every chain alive). A program that solves on one
@@ -477,11 +484,13 @@ def solve(chain: Chain, target: ArrayLike | Task | Sequence[Task], q0: ArrayLike
 _compiled: dict[str, Any] = {"prefer": True}  # the process's default, and the module once imported
 
 
-def prefer_compiled(on: bool) -> None:
+def prefer_compiled(on: bool) -> bool:
     """Set the process's default for ``compiled_attempts`` (True unless set; ``ARMCTL_COMPILED`` in
-    the environment overrides it). armctl's command line sets False: its commands solve a few
-    targets each, and loading the machine code (about 0.5 s a process) would cost more than it saves."""
-    _compiled["prefer"] = bool(on)
+    the environment overrides it) and return the previous one. armctl's command line sets False: its
+    commands solve a few targets each, and loading the machine code (about 0.5 s a process) would
+    cost more than it saves."""
+    previous, _compiled["prefer"] = _compiled["prefer"], bool(on)
+    return previous
 
 
 def compiled_attempts() -> ModuleType | None:

@@ -184,3 +184,19 @@ def test_a_target_at_full_stretch_is_solved_as_by_the_interpreter(monkeypatch: p
         # a straight-line push to 1.2 x the tip's distance: the descent ends stretched, near singular
         a, b = solve_both(monkeypatch, chain, 1.2 * X[:3, 3], mode="position", timeout=None, max_restarts=3)
         assert b.position_error == pytest.approx(a.position_error, rel=1e-6, abs=1e-9)
+
+
+def test_the_switch_the_environment_overrides(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The library's default is the compiled attempts; prefer_compiled(False) (the command line's)
+    turns them off unless ARMCTL_COMPILED=1; ARMCTL_COMPILED=0 turns them off everywhere."""
+    monkeypatch.delenv("ARMCTL_COMPILED", raising=False)
+    assert ik.compiled_attempts() is ik_compiled
+    try:
+        ik.prefer_compiled(False)
+        assert ik.compiled_attempts() is None
+        monkeypatch.setenv("ARMCTL_COMPILED", "1")
+        assert ik.compiled_attempts() is ik_compiled
+    finally:
+        ik.prefer_compiled(True)
+    monkeypatch.setenv("ARMCTL_COMPILED", "0")
+    assert ik.compiled_attempts() is None
