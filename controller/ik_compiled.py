@@ -27,7 +27,7 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from armctl.controller import descent, lsq
+from armctl.controller import descent, lsq, residuals
 from armctl.controller.chain_model import JointKind
 from armctl.controller.descent import Attempt, Settings
 from armctl.controller.ik_limits import ChainData
@@ -149,31 +149,10 @@ def fkjac(ints: Any, X_PJ: Any, tip_parent: int, tip_X: Any, q: Any, F: Any, Mv:
             J[0, col], J[1, col], J[2, col] = wx, wy, wz
         link = ints[0, link]
 
-@jit
-def log_rotation(m00: float, m01: float, m02: float, m10: float, m11: float, m12: float, m20: float, m21: float,
-                 m22: float) -> tuple[float, float, float, float]:  # fmt: skip
-    """residuals.log_rotation."""
-    vx, vy, vz = m21 - m12, m02 - m20, m10 - m01
-    s = 0.5 * math.sqrt(vx * vx + vy * vy + vz * vz)
-    c = 0.5 * (m00 + m11 + m22 - 1.0)
-    angle = math.atan2(s, c)
-    if s > 1e-4 or c > 0.0:
-        k = 0.5 + angle * angle / 12.0 if s < 1e-6 else 0.5 * angle / s
-        return vx * k, vy * k, vz * k, angle
-    d0, d1, d2 = m00 - c, m11 - c, m22 - c
-    one_c = 1.0 - c
-    if d0 >= d1 and d0 >= d2:
-        a0 = math.sqrt(max(d0, 0.0) / one_c)
-        a1, a2 = 0.5 * (m01 + m10) / (one_c * a0), 0.5 * (m02 + m20) / (one_c * a0)
-    elif d1 >= d2:
-        a1 = math.sqrt(max(d1, 0.0) / one_c)
-        a0, a2 = 0.5 * (m01 + m10) / (one_c * a1), 0.5 * (m12 + m21) / (one_c * a1)
-    else:
-        a2 = math.sqrt(max(d2, 0.0) / one_c)
-        a0, a1 = 0.5 * (m02 + m20) / (one_c * a2), 0.5 * (m12 + m21) / (one_c * a2)
-    if a0 * vx + a1 * vy + a2 * vz < 0.0:
-        a0, a1, a2 = -a0, -a1, -a2
-    return a0 * angle, a1 * angle, a2 * angle, angle
+# the interpreter's own scalar functions, compiled (one source)
+log_rotation = jit(residuals.log_rotation)
+axis_frame = jit(residuals.axis_frame)
+
 
 @jit
 def evaluate(ints: Any, X_PJ: Any, tip_parent: int, tip_X: Any, mode: int, g: Any, q: Any, F: Any, Mv: Any,
@@ -200,25 +179,20 @@ def evaluate(ints: Any, X_PJ: Any, tip_parent: int, tip_X: Any, mode: int, g: An
     ax = E[0] * g[3] + E[1] * g[4] + E[2] * g[5]
     ay = E[3] * g[3] + E[4] * g[4] + E[5] * g[5]
     az = E[6] * g[3] + E[7] * g[4] + E[8] * g[5]
-    dx, dy, dz = g[6], g[7], g[8]
-    cx, cy, cz = ay * dz - az * dy, az * dx - ax * dz, ax * dy - ay * dx
-    s = math.sqrt(cx * cx + cy * cy + cz * cz)
-    angle = math.atan2(s, ax * dx + ay * dy + az * dz)
-    if s < 1e-12:  # aligned or opposite: any direction normal to a (the smallest component's)
-        if abs(ax) <= abs(ay) and abs(ax) <= abs(az):
-            cx, cy, cz = 0.0, az, -ay
-        elif abs(ay) <= abs(az):
-            cx, cy, cz = -az, 0.0, ax
-        else:
-            cx, cy, cz = ay, -ax, 0.0
-        s = math.sqrt(cx * cx + cy * cy + cz * cz)
-    ux, uy, uz = cx / s, cy / s, cz / s
-    vx, vy, vz = ay * uz - az * uy, az * ux - ax * uz, ax * uy - ay * ux
+    angle, ux, uy, uz, vx, vy, vz = axis_frame(ax, ay, az, g[6], g[7], g[8])
     for c in range(n):
         rows[3, c] = ux * J[3, c] + uy * J[4, c] + uz * J[5, c]
         rows[4, c] = vx * J[3, c] + vy * J[4, c] + vz * J[5, c]
     e[3], e[4] = angle, 0.0
     return pp + angle * angle, math.sqrt(pp), angle
+
+@jit
+def rotate(M: Any, p: int, r: int, c: float, s: float) -> None:
+    """Columns p and r of M rotated by (c, s)."""
+    for i in range(M.shape[0]):
+        a, b = M[i, p], M[i, r]
+        M[i, p], M[i, r] = c * a - s * b, s * a + c * b
+
 
 @jit
 def jacobi_svd(W: Any, V: Any) -> None:
@@ -241,12 +215,8 @@ def jacobi_svd(W: Any, V: Any) -> None:
                 t = (1.0 if zeta >= 0.0 else -1.0) / (abs(zeta) + math.sqrt(1.0 + zeta * zeta))
                 c = 1.0 / math.sqrt(1.0 + t * t)
                 s = c * t
-                for i in range(W.shape[0]):
-                    a, b = W[i, p], W[i, r]
-                    W[i, p], W[i, r] = c * a - s * b, s * a + c * b
-                for i in range(V.shape[0]):
-                    a, b = V[i, p], V[i, r]
-                    V[i, p], V[i, r] = c * a - s * b, s * a + c * b
+                rotate(W, p, r, c, s)
+                rotate(V, p, r, c, s)
         if not rotated:
             return
 

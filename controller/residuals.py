@@ -50,7 +50,8 @@ class Goal:
 
 def log_rotation(m00: float, m01: float, m02: float, m10: float, m11: float, m12: float,
                  m20: float, m21: float, m22: float) -> tuple[float, float, float, float]:  # fmt: skip
-    """Rotation vector (x, y, z) [rad] and angle [rad] of a rotation matrix (log map, robust at 0 and pi)."""
+    """Rotation vector (x, y, z) [rad] and angle [rad] of a rotation matrix (log map, robust at 0 and pi).
+    Scalar code only: ``controller.ik_compiled`` compiles this very function."""
     vx, vy, vz = m21 - m12, m02 - m20, m10 - m01  # 2 sin(angle) * axis
     s = 0.5 * math.sqrt(vx * vx + vy * vy + vz * vz)
     c = 0.5 * (m00 + m11 + m22 - 1.0)
@@ -58,17 +59,22 @@ def log_rotation(m00: float, m01: float, m02: float, m10: float, m11: float, m12
     if s > 1e-4 or c > 0.0:
         k = 0.5 + angle * angle / 12.0 if s < 1e-6 else 0.5 * angle / s
         return vx * k, vy * k, vz * k, angle
-    # near pi the axis comes from the symmetric part: (R + R^T)/2 - c I = (1 - c) a a^T
-    d = (m00 - c, m11 - c, m22 - c)
-    i = max(range(3), key=d.__getitem__)
-    sym = ((0.0, m01 + m10, m02 + m20), (m01 + m10, 0.0, m12 + m21), (m02 + m20, m12 + m21, 0.0))
+    # near pi the axis comes from the symmetric part: (R + R^T)/2 - c I = (1 - c) a a^T, read from
+    # its largest diagonal entry's row
+    d0, d1, d2 = m00 - c, m11 - c, m22 - c
     one_c = 1.0 - c
-    ai = math.sqrt(max(d[i], 0.0) / one_c)
-    a = [0.5 * sym[i][j] / (one_c * ai) for j in range(3)]
-    a[i] = ai
-    if a[0] * vx + a[1] * vy + a[2] * vz < 0.0:
-        a = [-x for x in a]
-    return a[0] * angle, a[1] * angle, a[2] * angle, angle
+    if d0 >= d1 and d0 >= d2:
+        a0 = math.sqrt(max(d0, 0.0) / one_c)
+        a1, a2 = 0.5 * (m01 + m10) / (one_c * a0), 0.5 * (m02 + m20) / (one_c * a0)
+    elif d1 >= d2:
+        a1 = math.sqrt(max(d1, 0.0) / one_c)
+        a0, a2 = 0.5 * (m01 + m10) / (one_c * a1), 0.5 * (m12 + m21) / (one_c * a1)
+    else:
+        a2 = math.sqrt(max(d2, 0.0) / one_c)
+        a0, a1 = 0.5 * (m02 + m20) / (one_c * a2), 0.5 * (m12 + m21) / (one_c * a2)
+    if a0 * vx + a1 * vy + a2 * vz < 0.0:
+        a0, a1, a2 = -a0, -a1, -a2
+    return a0 * angle, a1 * angle, a2 * angle, angle
 
 
 def _pose_rows(g: Goal, out: tuple) -> Evaluation:
@@ -96,13 +102,18 @@ def _position_rows(g: Goal, out: tuple) -> Evaluation:
 
 def axis_frame(ax: float, ay: float, az: float, dx: float, dy: float, dz: float) -> tuple[float, ...]:
     """Angle [rad] from the tool axis a to the target direction d (both unit), the unit axis u of
-    the rotation taking a to d (normal to a) and v = a x u: (angle, ux, uy, uz, vx, vy, vz)."""
+    the rotation taking a to d (normal to a) and v = a x u: (angle, ux, uy, uz, vx, vy, vz).
+    Scalar code only: ``controller.ik_compiled`` compiles this very function."""
     cx, cy, cz = ay * dz - az * dy, az * dx - ax * dz, ax * dy - ay * dx  # a x d
     s = math.sqrt(cx * cx + cy * cy + cz * cz)
     angle = math.atan2(s, ax * dx + ay * dy + az * dz)
-    if s < 1e-12:  # aligned or opposite: any direction normal to a
-        h = min((abs(ax), 0), (abs(ay), 1), (abs(az), 2))[1]
-        cx, cy, cz = ((0.0, az, -ay), (-az, 0.0, ax), (ay, -ax, 0.0))[h]
+    if s < 1e-12:  # aligned or opposite: any direction normal to a (across its smallest component)
+        if abs(ax) <= abs(ay) and abs(ax) <= abs(az):
+            cx, cy, cz = 0.0, az, -ay
+        elif abs(ay) <= abs(az):
+            cx, cy, cz = -az, 0.0, ax
+        else:
+            cx, cy, cz = ay, -ax, 0.0
         s = math.sqrt(cx * cx + cy * cy + cz * cz)
     ux, uy, uz = cx / s, cy / s, cz / s
     return angle, ux, uy, uz, ay * uz - az * uy, az * ux - ax * uz, ax * uy - ay * ux
