@@ -24,7 +24,7 @@ targets and errors are expressed in B (= W for a chain without a base).
   converged.
 
   With the optional extra ``armctl[fast]`` (numba) each attempt of a one-goal,
-  unweighted solve on a chain of hinges and slides runs in machine code
+  unweighted solve (hinges, slides, ball joints) runs in machine code
   (``controller.ik_compiled``: the same method, step for step), ten or more
   times faster; ``compiled_attempts`` says whether it is in use (the library's
   default where installed, not the command line's: ``prefer_compiled``;

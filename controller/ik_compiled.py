@@ -2,7 +2,7 @@
 
 Needs the optional extra ``armctl[fast]`` (numba); ``controller.ik`` imports this module
 only then (``controller.ik.compiled_attempts``), and runs each attempt of a one-goal,
-unweighted solve on a chain of hinges and slides here instead of in the interpreter: the
+unweighted solve here (hinges, slides and ball joints) instead of in the interpreter: the
 same method step for step (the error and Jacobian of ``controller.residuals``, the damped
 normal equations of ``controller.lsq`` with its SVD fallback, the active set, the clipped and
 halved step, the stall and stationary tests, the constants of ``controller.descent``),
@@ -27,9 +27,10 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from armctl.controller import descent, lsq, residuals
+from armctl.controller import chain_kernel, descent, lsq, residuals
 from armctl.controller.chain_model import JointKind
 from armctl.controller.descent import Attempt, Settings
+from armctl.controller import ik_limits
 from armctl.controller.ik_limits import ChainData
 from armctl.controller.kinematics import Chain
 from armctl.controller.residuals import Goal
@@ -37,17 +38,19 @@ from armctl.controller.residuals import Goal
 __all__ = ["Compiled", "applies", "nearest"]
 
 _MODES = {"pose": 0, "position": 1, "axis": 2}
+_KINDS = {JointKind.HINGE: 0, JointKind.SLIDE: 1, JointKind.BALL: 2}
 # The method's constants, read once (numba freezes globals into the machine code)
 MU, LAMBDA0, HALVINGS, POLISH_HALVINGS = descent.MU, descent.LAMBDA0, descent.HALVINGS, descent._POLISH_HALVINGS  # noqa: SLF001
 SLOW, SLOW_RUN, NEAR, STATIONARY, ROUNDS = descent.SLOW, descent.SLOW_RUN, descent.NEAR, descent.STATIONARY, descent.ACTIVE_ROUNDS
 NEAR_SINGULAR = descent._NEAR_SINGULAR  # noqa: SLF001
 SVD_EPS, SVD_DAMP = lsq.SVD_EPS, lsq.SVD_DAMP
+INSIDE = ik_limits._INSIDE  # noqa: SLF001
 jit = njit(cache=True, nogil=True, error_model="numpy")
 
 def applies(chain: Chain, goals: Sequence[Goal]) -> bool:
-    """Whether the compiled attempt serves these goals: one goal, unweighted, on a chain without
-    ball joints (several goals, weights and ball joints stay in the interpreter)."""
-    return len(goals) == 1 and goals[0].w is None and not any(j.kind is JointKind.BALL for j in chain.joints)
+    """Whether the compiled attempt serves these goals: one goal, unweighted (several goals and
+    weights stay in the interpreter)."""
+    return len(goals) == 1 and goals[0].w is None
 
 
 class Compiled:
@@ -59,7 +62,7 @@ class Compiled:
         links = chain._links  # noqa: SLF001 (the chain's geometry, as its own kernels read it)
         parent_link, tip_X = chain._tip_frames[tip]  # noqa: SLF001
         self.n = chain.n
-        self.ints = np.array([[lk.parent for lk in links], [0 if lk.joint.kind is JointKind.HINGE else 1 for lk in links],
+        self.ints = np.array([[lk.parent for lk in links], [_KINDS[lk.joint.kind] for lk in links],
                               [lk.joint.index for lk in links]], dtype=np.int64).reshape(3, len(links))  # fmt: skip
         self.X_PJ = np.array([lk.X_PJ for lk in links], dtype=np.float64).reshape(len(links), 12)
         self.tip_parent = int(parent_link)
@@ -74,6 +77,7 @@ class Compiled:
         elif goal.mode == "axis":
             g[3:6], g[6:9] = goal.tool, goal.R
         lower, upper, max_step = np.array(data.lower), np.array(data.upper), np.array(data.max_step)
+        balls = np.array(data.balls, dtype=np.float64).reshape(len(data.balls), 2)
         uniform = 0.0 if data.uniform_step is None else float(data.uniform_step)
         ints, X_PJ, tip_parent, tip_X, n = self.ints, self.X_PJ, self.tip_parent, self.tip_X, self.n
 
@@ -81,7 +85,7 @@ class Compiled:
             rest = np.zeros(n) if s.rest is None else np.array(s.rest, dtype=np.float64)
             out = np.empty(n)
             # the argument types fixed (an int tolerance would make numba compile another version)
-            cost, pe, re, it, ok = descend(ints, X_PJ, tip_parent, tip_X, mode, g, lower, upper, max_step, uniform,
+            cost, pe, re, it, ok = descend(ints, X_PJ, tip_parent, tip_X, mode, g, lower, upper, balls, max_step, uniform,
                                            np.array(q, dtype=np.float64), float(s.position_tolerance),
                                            float(s.orientation_tolerance), int(s.max_iterations), rest,
                                            s.rest is not None, float(s.rest_gain), bool(polish), out)  # fmt: skip
@@ -108,8 +112,9 @@ def compose(A: Any, X: Any, out: Any) -> None:  # out = A @ X, 12-entry layout (
         out[9 + i] = a0 * X[9] + a1 * X[10] + a2 * X[11] + A[9 + i]
 
 @jit
-def fkjac(ints: Any, X_PJ: Any, tip_parent: int, tip_X: Any, q: Any, F: Any, Mv: Any, E: Any, J: Any) -> None:
-    """Tip pose E (12) and Jacobian J (6, n) at q; F, Mv: per link the joint frame and the moved frame."""
+def fkjac(ints: Any, X_PJ: Any, tip_parent: int, tip_X: Any, q: Any, F: Any, Mv: Any, B: Any, E: Any, J: Any) -> None:
+    """Tip pose E (12) and Jacobian J (6, n) at q; F, Mv: per link the joint frame and the moved frame,
+    B: a ball joint's left Jacobian J_l (row-major)."""
     for i in range(X_PJ.shape[0]):
         p = ints[0, i]
         if p < 0:
@@ -125,11 +130,20 @@ def fkjac(ints: Any, X_PJ: Any, tip_parent: int, tip_X: Any, q: Any, F: Any, Mv:
                 Mv[i, 3 * r + 1] = c * b - s * a
                 Mv[i, 3 * r + 2] = F[i, 3 * r + 2]
                 Mv[i, 9 + r] = F[i, 9 + r]
-        else:  # slide: along the joint's z
+        elif ints[1, i] == 1:  # slide: along the joint's z
             for r in range(9):
                 Mv[i, r] = F[i, r]
             for r in range(3):
                 Mv[i, 9 + r] = F[i, 9 + r] + x * F[i, 3 * r + 2]
+        else:  # ball: X_BJ @ R(r), r the rotation vector
+            j = ints[2, i]
+            t = rotvec_terms(q[j], q[j + 1], q[j + 2])
+            for r in range(3):
+                for c in range(3):
+                    Mv[i, 3 * r + c] = F[i, 3 * r] * t[c] + F[i, 3 * r + 1] * t[3 + c] + F[i, 3 * r + 2] * t[6 + c]
+                Mv[i, 9 + r] = F[i, 9 + r]
+            for k in range(9):
+                B[i, k] = t[9 + k]
     if tip_parent < 0:
         E[:] = tip_X
     else:
@@ -138,27 +152,35 @@ def fkjac(ints: Any, X_PJ: Any, tip_parent: int, tip_X: Any, q: Any, F: Any, Mv:
     link = tip_parent
     while link >= 0:
         col = ints[2, link]
-        wx, wy, wz = F[link, 2], F[link, 5], F[link, 8]
-        if ints[1, link] == 0:
+        kind = ints[1, link]
+        if kind == 1:  # slide: the joint's z, linear only
+            J[0, col], J[1, col], J[2, col] = F[link, 2], F[link, 5], F[link, 8]
+        else:  # hinge: w = the joint's z; ball: w = R_BJ J_l[:, c] per coordinate c; column (w x d, w)
             dx, dy, dz = E[9] - F[link, 9], E[10] - F[link, 10], E[11] - F[link, 11]
-            J[0, col] = wy * dz - wz * dy
-            J[1, col] = wz * dx - wx * dz
-            J[2, col] = wx * dy - wy * dx
-            J[3, col], J[4, col], J[5, col] = wx, wy, wz
-        else:
-            J[0, col], J[1, col], J[2, col] = wx, wy, wz
+            for c in range(1 if kind == 0 else 3):
+                if kind == 0:
+                    wx, wy, wz = F[link, 2], F[link, 5], F[link, 8]
+                else:
+                    wx = F[link, 0] * B[link, c] + F[link, 1] * B[link, 3 + c] + F[link, 2] * B[link, 6 + c]
+                    wy = F[link, 3] * B[link, c] + F[link, 4] * B[link, 3 + c] + F[link, 5] * B[link, 6 + c]
+                    wz = F[link, 6] * B[link, c] + F[link, 7] * B[link, 3 + c] + F[link, 8] * B[link, 6 + c]
+                J[0, col + c] = wy * dz - wz * dy
+                J[1, col + c] = wz * dx - wx * dz
+                J[2, col + c] = wx * dy - wy * dx
+                J[3, col + c], J[4, col + c], J[5, col + c] = wx, wy, wz
         link = ints[0, link]
 
 # the interpreter's own scalar functions, compiled (one source)
 log_rotation = jit(residuals.log_rotation)
 axis_frame = jit(residuals.axis_frame)
+rotvec_terms = jit(chain_kernel.rotvec_terms)
 
 
 @jit
 def evaluate(ints: Any, X_PJ: Any, tip_parent: int, tip_X: Any, mode: int, g: Any, q: Any, F: Any, Mv: Any,
-             E: Any, J: Any, e: Any, rows: Any) -> tuple[float, float, float]:  # fmt: skip
+             B: Any, E: Any, J: Any, e: Any, rows: Any) -> tuple[float, float, float]:  # fmt: skip
     """residuals' error e and rows for the mode at q: (cost, position error, angle)."""
-    fkjac(ints, X_PJ, tip_parent, tip_X, q, F, Mv, E, J)
+    fkjac(ints, X_PJ, tip_parent, tip_X, q, F, Mv, B, E, J)
     n = J.shape[1]
     ex, ey, ez = g[0] - E[9], g[1] - E[10], g[2] - E[11]
     pp = ex * ex + ey * ey + ez * ez
@@ -348,8 +370,9 @@ def step(rows: Any, m: int, e: Any, lam: float, cost: float, z: Any, redundant: 
 
 
 @jit
-def clip(q: Any, dq: Any, alpha: float, lower: Any, upper: Any, out: Any) -> bool:
-    """ik_limits.clip of q + alpha dq into out; whether a coordinate was moved onto a limit."""
+def clip(q: Any, dq: Any, alpha: float, lower: Any, upper: Any, balls: Any, out: Any) -> bool:
+    """ik_limits.clip of q + alpha dq into out; whether a coordinate was moved onto a limit of the box.
+    balls: (first coordinate, cone) per ball joint."""
     touched = False
     for i in range(q.shape[0]):
         x = q[i] + alpha * dq[i]
@@ -358,20 +381,26 @@ def clip(q: Any, dq: Any, alpha: float, lower: Any, upper: Any, out: Any) -> boo
         elif x > upper[i]:
             x, touched = upper[i], True
         out[i] = x
+    for b in range(balls.shape[0]):
+        i, cone = int(balls[b, 0]), balls[b, 1]
+        angle = math.sqrt(out[i] * out[i] + out[i + 1] * out[i + 1] + out[i + 2] * out[i + 2])
+        if angle > cone:  # limited: onto the cone (a hair inside); unlimited: the same rotation
+            k = INSIDE * cone / angle if cone < math.pi else 1.0 - 2.0 * math.pi / angle
+            out[i], out[i + 1], out[i + 2] = out[i] * k, out[i + 1] * k, out[i + 2] * k
     return touched
 
 @jit
 def descend(ints: Any, X_PJ: Any, tip_parent: int, tip_X: Any, mode: int, g: Any, lower: Any, upper: Any,
-            max_step: Any, uniform: float, q0: Any, tol_p: float, tol_r: float, max_it: int, rest: Any,
+            balls: Any, max_step: Any, uniform: float, q0: Any, tol_p: float, tol_r: float, max_it: int, rest: Any,
             has_rest: bool, rest_gain: float, polish: bool, out: Any) -> tuple[float, float, float, int, bool]:  # fmt: skip
     """descent.descend from q0; the attempt's q into out: (cost, position error, angle, iterations, converged)."""
     n = q0.shape[0]
     L = X_PJ.shape[0]
-    F, Mv, E, J = np.empty((L, 12)), np.empty((L, 12)), np.empty(12), np.empty((6, n))
+    F, Mv, B, E, J = np.empty((L, 12)), np.empty((L, 12)), np.empty((L, 9)), np.empty(12), np.empty((6, n))
     m = 6 if mode == 0 else 3 if mode == 1 else 5
     e, rows, et, rowst = np.empty(6), np.empty((6, n)), np.empty(6), np.empty((6, n))
     q, qt = q0.copy(), np.empty(n)
-    cost, pe, re = evaluate(ints, X_PJ, tip_parent, tip_X, mode, g, q, F, Mv, E, J, e, rows)
+    cost, pe, re = evaluate(ints, X_PJ, tip_parent, tip_X, mode, g, q, F, Mv, B, E, J, e, rows)
     redundant = has_rest and m < n
     halvings = POLISH_HALVINGS if polish else HALVINGS
     slow, it = 0, 0
@@ -411,7 +440,7 @@ def descend(ints: Any, X_PJ: Any, tip_parent: int, tip_X: Any, mode: int, g: Any
             if uniform > 0.0:
                 scale = size / uniform
             alpha = 1.0 / scale if scale > 1.0 else 1.0
-            touched = clip(q, dq, alpha, lower, upper, qt)
+            touched = clip(q, dq, alpha, lower, upper, balls, qt)
             if not touched or rounds == ROUNDS - 1:
                 break
             # on a limit or past one: pin those coordinates there, solve again for the others
@@ -440,12 +469,12 @@ def descend(ints: Any, X_PJ: Any, tip_parent: int, tip_X: Any, mode: int, g: Any
         accepted = False
         costt = pet = ret = 0.0
         for _ in range(halvings + 1):
-            costt, pet, ret = evaluate(ints, X_PJ, tip_parent, tip_X, mode, g, qt, F, Mv, E, J, et, rowst)
+            costt, pet, ret = evaluate(ints, X_PJ, tip_parent, tip_X, mode, g, qt, F, Mv, B, E, J, et, rowst)
             if costt < cost or (have_best and pet <= tol_p and ret <= tol_r):
                 accepted = True
                 break
             alpha *= 0.5
-            clip(q, dq, alpha, lower, upper, qt)
+            clip(q, dq, alpha, lower, upper, balls, qt)
         if not accepted:
             break  # no descent along the step: a local minimum (possibly on the limits)
         slow = slow + 1 if costt > SLOW * cost and costt > NEAR else 0
@@ -488,9 +517,9 @@ def _warm() -> None:
     ints = np.array([[-1], [0], [0]], dtype=np.int64)
     X = np.array([[1.0, 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0]])
     tip = np.array([1.0, 0, 0, 0, 1, 0, 0, 0, 1, 0.1, 0, 0])
-    lim = np.array([-1.0]), np.array([1.0]), np.array([1.0])
+    lower, upper, balls, step = np.array([-1.0]), np.array([1.0]), np.zeros((0, 2)), np.array([1.0])
     for mode in (0, 1, 2):
-        descend(ints, X, 0, tip, mode, np.zeros(15), *lim, 1.0, np.zeros(1), 1e-6, 1e-6, 1, np.zeros(1), False, 0.5,
+        descend(ints, X, 0, tip, mode, np.zeros(15), lower, upper, balls, step, 1.0, np.zeros(1), 1e-6, 1e-6, 1, np.zeros(1), False, 0.5,
                 False, np.empty(1))  # fmt: skip
     nearest(np.zeros(13, np.float32), np.zeros((13, 1), np.float32), 1)
 
