@@ -306,7 +306,7 @@ class Solver:
             tip = goals[0].tip
             if tip not in self._compiled:
                 self._compiled[tip] = fast.Compiled(chain, tip)
-            run = self._compiled[tip].bind(goals[0], data)
+            run = self._compiled[tip].bind(goals[0], data, rest_q)
         else:
             evaluate = evaluator(chain, goals, self._kernels)
 

@@ -20,6 +20,8 @@ where that is not writable): only the first run on a machine compiles (some seco
 from __future__ import annotations
 
 import math
+import os
+import sys
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -68,7 +70,9 @@ class Compiled:
         self.tip_parent = int(parent_link)
         self.tip_X = np.array(tip_X, dtype=np.float64)
 
-    def bind(self, goal: Goal, data: ChainData) -> Callable[..., Attempt]:
+    def bind(self, goal: Goal, data: ChainData, rest: Sequence[float] | None) -> Callable[..., Attempt]:
+        """f(q, settings, polish=False) -> Attempt for this goal within ``data``'s limits (``rest``: the
+        settings' rest configuration, the same for every attempt of a solve)."""
         mode = _MODES[goal.mode]
         g = np.zeros(15)  # p_BT, the tool axis, then R_BT row-major (pose) or the direction d (axis)
         g[:3] = goal.p
@@ -80,15 +84,15 @@ class Compiled:
         balls = np.array(data.balls, dtype=np.float64).reshape(len(data.balls), 2)
         uniform = 0.0 if data.uniform_step is None else float(data.uniform_step)
         ints, X_PJ, tip_parent, tip_X, n = self.ints, self.X_PJ, self.tip_parent, self.tip_X, self.n
+        rest_q = np.zeros(n) if rest is None else np.array(rest, dtype=np.float64)
+        out = np.empty(n)
 
         def run(q: Sequence[float], s: Settings, polish: bool = False) -> Attempt:
-            rest = np.zeros(n) if s.rest is None else np.array(s.rest, dtype=np.float64)
-            out = np.empty(n)
             # the argument types fixed (an int tolerance would make numba compile another version)
             cost, pe, re, it, ok = descend(ints, X_PJ, tip_parent, tip_X, mode, g, lower, upper, balls, max_step, uniform,
                                            np.array(q, dtype=np.float64), float(s.position_tolerance),
-                                           float(s.orientation_tolerance), int(s.max_iterations), rest,
-                                           s.rest is not None, float(s.rest_gain), bool(polish), out)  # fmt: skip
+                                           float(s.orientation_tolerance), int(s.max_iterations), rest_q,
+                                           rest is not None, float(s.rest_gain), bool(polish), out)  # fmt: skip
             return Attempt(out.tolist(), cost, pe, re, it, ok)
 
         return run
@@ -513,7 +517,15 @@ def _nearest(w: Any, features: Any, k: int, out: Any) -> None:
 
 def _warm() -> None:
     """Call every entry point once on a one-joint chain, so numba loads (or, the first time on a
-    machine, compiles) the machine code at import, not inside a solve's time budget."""
+    machine, compiles) the machine code at import, not inside a solve's time budget. Says so on
+    stderr when there is nothing to load (a pause of some seconds should not look like a hang)."""
+    try:
+        cached = os.path.exists(descend._cache._cache_file._index_path)  # noqa: SLF001 (numba's cache index)
+    except AttributeError:  # another numba's layout: say nothing
+        cached = True
+    if not cached:
+        print("armctl: compiling the IK's machine code for this machine (armctl[fast]; once, about 20 s)",
+              file=sys.stderr, flush=True)  # fmt: skip
     ints = np.array([[-1], [0], [0]], dtype=np.int64)
     X = np.array([[1.0, 0, 0, 0, 1, 0, 0, 0, 1, 0, 0, 0]])
     tip = np.array([1.0, 0, 0, 0, 1, 0, 0, 0, 1, 0.1, 0, 0])
