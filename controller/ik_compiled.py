@@ -14,7 +14,9 @@ bounded by ``max_iterations``: tens of microseconds here).
 The results agree with the interpreter's to rounding: the sums run in another order, so a
 descent that ends on a knife edge (a step accepted or refused by 1e-16) may go another way.
 The machine code is cached on disk by numba (beside this file, or in numba's user cache
-where that is not writable): only the first run on a machine compiles (some seconds).
+where that is not writable): only the first run on a machine compiles (about 20 s on a
+2-core machine; a line on stderr says so), later processes load it (about 0.2 s, after numba's
+own import, about as much).
 """
 
 from __future__ import annotations
@@ -29,10 +31,9 @@ import numpy as np
 from numba import njit
 from numpy.typing import NDArray
 
-from armctl.controller import chain_kernel, descent, lsq, residuals
+from armctl.controller import chain_kernel, descent, ik_limits, lsq, residuals
 from armctl.controller.chain_model import JointKind
 from armctl.controller.descent import Attempt, Settings
-from armctl.controller import ik_limits
 from armctl.controller.ik_limits import ChainData
 from armctl.controller.kinematics import Chain
 from armctl.controller.residuals import Goal
@@ -49,6 +50,7 @@ SVD_EPS, SVD_DAMP = lsq.SVD_EPS, lsq.SVD_DAMP
 INSIDE = ik_limits._INSIDE  # noqa: SLF001
 jit = njit(cache=True, nogil=True, error_model="numpy")
 
+
 def applies(chain: Chain, goals: Sequence[Goal]) -> bool:
     """Whether the compiled attempt serves these goals: one goal, unweighted (several goals and
     weights stay in the interpreter)."""
@@ -57,7 +59,7 @@ def applies(chain: Chain, goals: Sequence[Goal]) -> bool:
 
 class Compiled:
     """One tip of a chain on the compiled attempt (a ``controller.ik.Solver`` keeps one per tip):
-    ``bind(goal, data)`` gives f(q, settings, polish=False) -> Attempt, which is
+    ``bind(goal, data, rest)`` gives f(q, settings, polish=False) -> Attempt, which is
     ``controller.descent.descend`` for that goal within the limits of ``data``."""
 
     def __init__(self, chain: Chain, tip: int) -> None:
@@ -107,6 +109,7 @@ def nearest(w: NDArray[np.float32], features: NDArray[np.float32], k: int) -> ND
 
 # ---- the compiled functions -------------------------------------------------------------------
 
+
 @jit
 def compose(A: Any, X: Any, out: Any) -> None:  # out = A @ X, 12-entry layout (R row-major, p)
     for i in range(3):
@@ -114,6 +117,7 @@ def compose(A: Any, X: Any, out: Any) -> None:  # out = A @ X, 12-entry layout (
         for j in range(3):
             out[3 * i + j] = a0 * X[j] + a1 * X[3 + j] + a2 * X[6 + j]
         out[9 + i] = a0 * X[9] + a1 * X[10] + a2 * X[11] + A[9 + i]
+
 
 @jit
 def fkjac(ints: Any, X_PJ: Any, tip_parent: int, tip_X: Any, q: Any, F: Any, Mv: Any, B: Any, E: Any, J: Any) -> None:
@@ -174,6 +178,7 @@ def fkjac(ints: Any, X_PJ: Any, tip_parent: int, tip_X: Any, q: Any, F: Any, Mv:
                 J[3, col + c], J[4, col + c], J[5, col + c] = wx, wy, wz
         link = ints[0, link]
 
+
 # the interpreter's own scalar functions, compiled (one source)
 log_rotation = jit(residuals.log_rotation)
 axis_frame = jit(residuals.axis_frame)
@@ -212,6 +217,7 @@ def evaluate(ints: Any, X_PJ: Any, tip_parent: int, tip_X: Any, mode: int, g: An
     e[3], e[4] = angle, 0.0
     return pp + angle * angle, math.sqrt(pp), angle
 
+
 @jit
 def rotate(M: Any, p: int, r: int, c: float, s: float) -> None:
     """Columns p and r of M rotated by (c, s)."""
@@ -246,6 +252,7 @@ def jacobi_svd(W: Any, V: Any) -> None:
         if not rotated:
             return
 
+
 @jit
 def svd_step(A: Any, rhs: Any, lam: float, cost: float) -> Any:
     """lsq.svd_step for the m x k system A."""
@@ -276,6 +283,7 @@ def svd_step(A: Any, rhs: Any, lam: float, cost: float) -> Any:
             proj = np.sum(W[:, c] * rhs) / sc
             dq += (gain * proj) * V[:, c]
     return dq
+
 
 @jit
 def normal_step(A: Any, m: int, k: int, rhs: Any, lam: float, dq: Any, N: Any, L: Any, w: Any) -> float:
@@ -392,6 +400,7 @@ def clip(q: Any, dq: Any, alpha: float, lower: Any, upper: Any, balls: Any, out:
             k = INSIDE * cone / angle if cone < math.pi else 1.0 - 2.0 * math.pi / angle
             out[i], out[i + 1], out[i + 2] = out[i] * k, out[i + 1] * k, out[i + 2] * k
     return touched
+
 
 @jit
 def descend(ints: Any, X_PJ: Any, tip_parent: int, tip_X: Any, mode: int, g: Any, lower: Any, upper: Any,

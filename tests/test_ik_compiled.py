@@ -16,7 +16,7 @@ from armctl.controller.kinematics import Chain
 from armctl.models.random_arm import random_arm
 
 pytest.importorskip("numba", reason="the compiled attempts need the extra armctl[fast] (numba)")
-from armctl.controller import ik_compiled  # noqa: E402
+from armctl.controller import ik_compiled
 
 TOLERANCE = 1e-5  # [m] and [rad] (TRAC-IK's, the benchmark's)
 TARGETS = 25  # per arm and mode
