@@ -306,7 +306,8 @@ class Solver:
             tip = goals[0].tip
             if tip not in self._compiled:
                 self._compiled[tip] = fast.Compiled(chain, tip)
-            run = self._compiled[tip].bind(goals[0], data, rest_q)
+            run = self._compiled[tip].bind(goals[0], data, Settings(position_tolerance, orientation_tolerance,
+                                                                    max_iterations, rest_q, rest_gain, None, clock))  # fmt: skip
         else:
             evaluate = evaluator(chain, goals, self._kernels)
 
@@ -347,8 +348,8 @@ class Solver:
                 att = Attempt(near_seed(data, att.q, seed_q), att.cost, att.position_error,
                               att.orientation_error, att.iterations, True)  # fmt: skip
             hits = collisions(chain, data, mjdata, att.q) if mjdata is not None else ()
-            if att.converged and not hits:
-                found.append((sum((a - b) ** 2 for a, b in zip(att.q, seed_q)), att, hits))
+            if att.converged and not hits:  # (the distance to the seed ranks several solutions)
+                found.append((sum((a - b) ** 2 for a, b in zip(att.q, seed_q)) if solutions > 1 else 0.0, att, hits))
                 if len(found) >= solutions:
                     break
             rank = (att.cost, len(hits) > 0)  # the closest, with its contacts reported
@@ -364,7 +365,7 @@ class Solver:
                 near = seeds.nearest(table, goals, select)  # type: ignore[arg-type]
             q = restart_q(restarts)
         if found:
-            _, att, hits = min(found, key=lambda f: f[0])
+            _, att, hits = min(found, key=lambda f: f[0]) if len(found) > 1 else found[0]
             reason = StopReason.CONVERGED
         else:
             assert best is not None

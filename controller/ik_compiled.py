@@ -59,7 +59,7 @@ def applies(chain: Chain, goals: Sequence[Goal]) -> bool:
 
 class Compiled:
     """One tip of a chain on the compiled attempt (a ``controller.ik.Solver`` keeps one per tip):
-    ``bind(goal, data, rest)`` gives f(q, settings, polish=False) -> Attempt, which is
+    ``bind(goal, data, settings)`` gives f(q, settings, polish=False) -> Attempt, which is
     ``controller.descent.descend`` for that goal within the limits of ``data``."""
 
     def __init__(self, chain: Chain, tip: int) -> None:
@@ -71,10 +71,12 @@ class Compiled:
         self.X_PJ = np.array([lk.X_PJ for lk in links], dtype=np.float64).reshape(len(links), 12)
         self.tip_parent = int(parent_link)
         self.tip_X = np.array(tip_X, dtype=np.float64)
+        self._data: ChainData | None = None
+        self._limits: tuple[Any, ...] = ()
 
-    def bind(self, goal: Goal, data: ChainData, rest: Sequence[float] | None) -> Callable[..., Attempt]:
-        """f(q, settings, polish=False) -> Attempt for this goal within ``data``'s limits (``rest``: the
-        settings' rest configuration, the same for every attempt of a solve)."""
+    def bind(self, goal: Goal, data: ChainData, s: Settings) -> Callable[..., Attempt]:
+        """f(q, settings, polish=False) -> Attempt for this goal within ``data``'s limits; its tolerances,
+        iterations and rest configuration are those of ``s`` (a solve's: the same for every attempt)."""
         mode = _MODES[goal.mode]
         g = np.zeros(15)  # p_BT, the tool axis, then R_BT row-major (pose) or the direction d (axis)
         g[:3] = goal.p
@@ -82,19 +84,23 @@ class Compiled:
             g[6:15] = goal.R
         elif goal.mode == "axis":
             g[3:6], g[6:9] = goal.tool, goal.R
-        lower, upper, max_step = np.array(data.lower), np.array(data.upper), np.array(data.max_step)
-        balls = np.array(data.balls, dtype=np.float64).reshape(len(data.balls), 2)
-        uniform = 0.0 if data.uniform_step is None else float(data.uniform_step)
+        if data is not self._data:  # the limits in the kernel's form, kept for the chain's own (unnarrowed) limits
+            self._data, self._limits = data, (
+                np.array(data.lower), np.array(data.upper), np.array(data.max_step),
+                np.array(data.balls, dtype=np.float64).reshape(len(data.balls), 2),
+                0.0 if data.uniform_step is None else float(data.uniform_step))  # fmt: skip
+        lower, upper, max_step, balls, uniform = self._limits
         ints, X_PJ, tip_parent, tip_X, n = self.ints, self.X_PJ, self.tip_parent, self.tip_X, self.n
-        rest_q = np.zeros(n) if rest is None else np.array(rest, dtype=np.float64)
+        has_rest = s.rest is not None
+        rest_q = np.array(s.rest, dtype=np.float64) if has_rest else np.zeros(n)
+        # the argument types fixed (an int tolerance would make numba compile another version)
+        tol_p, tol_r, max_it, gain = float(s.position_tolerance), float(s.orientation_tolerance), int(s.max_iterations), float(s.rest_gain)
         out = np.empty(n)
 
-        def run(q: Sequence[float], s: Settings, polish: bool = False) -> Attempt:
-            # the argument types fixed (an int tolerance would make numba compile another version)
+        def run(q: Sequence[float], _: Settings, polish: bool = False) -> Attempt:
             cost, pe, re, it, ok = descend(ints, X_PJ, tip_parent, tip_X, mode, g, lower, upper, balls, max_step, uniform,
-                                           np.array(q, dtype=np.float64), float(s.position_tolerance),
-                                           float(s.orientation_tolerance), int(s.max_iterations), rest_q,
-                                           rest is not None, float(s.rest_gain), bool(polish), out)  # fmt: skip
+                                           np.array(q, dtype=np.float64), tol_p, tol_r, max_it, rest_q, has_rest, gain,
+                                           polish, out)  # fmt: skip
             return Attempt(out.tolist(), cost, pe, re, it, ok)
 
         return run
@@ -511,6 +517,8 @@ def _nearest(w: Any, features: Any, k: int, out: Any) -> None:
     d = np.zeros(M, np.float32)
     for f in range(features.shape[0]):
         wf = w[f]
+        if wf == 0.0:  # a feature the mode does not weigh (rotation in mode "position"): not read at all
+            continue
         for r in range(M):
             d[r] += wf * features[f, r]
     best = np.full(k, np.inf, np.float32)
