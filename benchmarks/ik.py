@@ -374,7 +374,8 @@ def goals_summary(rows: list[dict[str, Any]], worst: int = 6) -> list[str]:
         mine = [r for r in rows if r["goal"] == goal]
         short = [r for r in mine if r["met"] != "yes"]
         xs = [r["x"] for r in mine]
-        span = f"{min(xs):.3g}-{max(xs):.3g}" if xs else "-"
+        # four significant digits: a rate of 99.95 % must not print as 100
+        span = f"{min(xs):.4g}-{max(xs):.4g}" if xs else "-"
         starts = ", ".join(sorted({r["start"] for r in mine}))
         if not short:
             out.append(f"{goal}: met on all {len(mine)} cells (starts {starts}; range {span})")
