@@ -53,6 +53,7 @@ import inspect
 import math
 import os
 import time
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from types import ModuleType
@@ -76,6 +77,7 @@ Mode = Literal["pose", "position", "axis"]
 _TOOL_AXIS = (0.0, 0.0, 1.0)  # the default tool axis [tip frame]
 _POLISH_SHARE = 0.1  # of the time budget kept for polishing the closest configuration after a failed search
 _CACHED = 16  # chains whose Solvers the one-call forms keep
+_COMPILED_ITERATIONS = 200  # the most iterations per attempt the compiled attempts run under a time budget
 
 
 class StopReason(enum.Enum):
@@ -302,7 +304,12 @@ class Solver:
         table = self.table if max_restarts > 0 else None  # built outside the time budget
         fast = compiled_attempts()  # loaded (the first time) outside the time budget too
         select = None if fast is None else fast.nearest
-        if fast is not None and fast.applies(chain, goals):
+        # The compiled attempt is not interrupted by a deadline (the interpreter checks it every
+        # iteration): under a time budget it runs only on the real clock and with attempts short
+        # enough (_COMPILED_ITERATIONS at about 1-3 us each) that a budget is overrun by little.
+        timed = timeout is not None or first_timeout is not None
+        if fast is not None and fast.applies(chain, goals) and (
+                not timed or (clock is time.perf_counter and max_iterations <= _COMPILED_ITERATIONS)):  # fmt: skip
             tip = goals[0].tip
             if tip not in self._compiled:
                 self._compiled[tip] = fast.Compiled(chain, tip)
@@ -507,10 +514,15 @@ def compiled_attempts() -> ModuleType | None:
             from armctl.controller import ik_compiled
         except ImportError:  # not installed (or numba unusable with this numpy)
             ik_compiled = None  # type: ignore[assignment]
+        except Exception as e:  # noqa: BLE001 (numba failed to build or load: the interpreter still works)
+            warnings.warn(f"armctl: the compiled IK attempts are unusable here ({type(e).__name__}: {e}); "
+                          "solving in the interpreter", RuntimeWarning, stacklevel=2)  # fmt: skip
+            ik_compiled = None  # type: ignore[assignment]
         _compiled["module"] = ik_compiled
     return _compiled["module"]
 
 
+@functools.cache
 def _blas_threads() -> Any:
     """The process's BLAS thread pools (``threadpoolctl``; found once, about 0.5 ms)."""
     from threadpoolctl import ThreadpoolController

@@ -9,7 +9,8 @@ halved step, the stall and stationary tests, the constants of ``controller.desce
 written as loops over the chain's fixed transforms rather than generated straight-line code,
 so one compiled function serves every chain. The restarts, the lookup table and the time
 budget stay in ``controller.ik``; an attempt is not interrupted by the deadline (it is
-bounded by ``max_iterations``: tens of microseconds here).
+bounded by ``max_iterations``: tens of microseconds here; ``controller.ik`` keeps solves with a
+time budget on a fake clock or with long attempts in the interpreter).
 
 The results agree with the interpreter's to rounding: the sums run in another order, so a
 descent that ends on a knife edge (a step accepted or refused by 1e-16) may go another way.
@@ -71,8 +72,7 @@ class Compiled:
         self.X_PJ = np.array([lk.X_PJ for lk in links], dtype=np.float64).reshape(len(links), 12)
         self.tip_parent = int(parent_link)
         self.tip_X = np.array(tip_X, dtype=np.float64)
-        self._data: ChainData | None = None
-        self._limits: tuple[Any, ...] = ()
+        self._limits: tuple[Any, ...] = (None,)
 
     def bind(self, goal: Goal, data: ChainData, s: Settings) -> Callable[..., Attempt]:
         """f(q, settings, polish=False) -> Attempt for this goal within ``data``'s limits; its tolerances,
@@ -84,12 +84,12 @@ class Compiled:
             g[6:15] = goal.R
         elif goal.mode == "axis":
             g[3:6], g[6:9] = goal.tool, goal.R
-        if data is not self._data:  # the limits in the kernel's form, kept for the chain's own (unnarrowed) limits
-            self._data, self._limits = data, (
-                np.array(data.lower), np.array(data.upper), np.array(data.max_step),
-                np.array(data.balls, dtype=np.float64).reshape(len(data.balls), 2),
-                0.0 if data.uniform_step is None else float(data.uniform_step))  # fmt: skip
-        lower, upper, max_step, balls, uniform = self._limits
+        cache = self._limits  # the limits in the kernel's form, kept for the chain's own (unnarrowed) limits;
+        if cache[0] is not data:  # replaced whole, read once (Solvers may be shared between threads)
+            cache = self._limits = (data, np.array(data.lower), np.array(data.upper), np.array(data.max_step),
+                                    np.array(data.balls, dtype=np.float64).reshape(len(data.balls), 2),
+                                    0.0 if data.uniform_step is None else float(data.uniform_step))  # fmt: skip
+        _, lower, upper, max_step, balls, uniform = cache
         ints, X_PJ, tip_parent, tip_X, n = self.ints, self.X_PJ, self.tip_parent, self.tip_X, self.n
         has_rest = s.rest is not None
         rest_q = np.array(s.rest, dtype=np.float64) if has_rest else np.zeros(n)

@@ -76,7 +76,8 @@ def nearest(table: Table, goals: Sequence[Goal],
             ) -> list[list[float]]:  # fmt: skip
     """The table's configurations nearest to the goal in task space, nearest first (none for
     several goals). ``select(w, features, k)``: the indices of the k smallest ``w @ features``,
-    smallest first (default numpy's; ``controller.ik_compiled`` has a compiled one)."""
+    smallest first, ties in row order (default numpy's; ``controller.ik_compiled`` has a compiled
+    one, whose single-precision sums may round differently)."""
     if len(goals) != 1:
         return []
     g = goals[0]
@@ -99,5 +100,5 @@ def nearest(table: Table, goals: Sequence[Goal],
     if select is not None:
         return table.q[select(np.array(w, dtype=np.float32), features, k)].tolist()
     d = np.array(w, dtype=np.float32) @ features
-    idx = np.argpartition(d, k - 1)[:k]
-    return table.q[idx[np.argsort(d[idx])]].tolist()
+    idx = np.sort(np.argpartition(d, k - 1)[:k])  # ties in row order, as the compiled selection keeps them
+    return table.q[idx[np.argsort(d[idx], kind="stable")]].tolist()
