@@ -28,7 +28,6 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
 
 from armctl.controller import (  # noqa: E402 (after the thread setting)
     cli_calibrate,
-    ik,
     cli_common,
     cli_follow,
     cli_jog,
@@ -37,6 +36,7 @@ from armctl.controller import (  # noqa: E402 (after the thread setting)
     cli_run,
     cli_servo,
     cli_teleop,
+    ik,
     ui,
     workspace,
 )

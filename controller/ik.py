@@ -302,6 +302,9 @@ class Solver:
             if qpos is not None:
                 mjdata.qpos[:] = vector(qpos, (chain.model.nq,), "qpos")
         table = self.table if max_restarts > 0 else None  # built outside the time budget
+        # the search stops early enough to leave the polish of the closest configuration its share
+        # (the deadline set once the clock starts, below)
+        settings = Settings(position_tolerance, orientation_tolerance, max_iterations, rest_q, rest_gain, None, clock)
         fast = compiled_attempts()  # loaded (the first time) outside the time budget too
         select = None if fast is None else fast.nearest
         # The compiled attempt is not interrupted by a deadline (the interpreter checks it every
@@ -313,8 +316,7 @@ class Solver:
             tip = goals[0].tip
             if tip not in self._compiled:
                 self._compiled[tip] = fast.Compiled(chain, tip)
-            run = self._compiled[tip].bind(goals[0], data, Settings(position_tolerance, orientation_tolerance,
-                                                                    max_iterations, rest_q, rest_gain, None, clock))  # fmt: skip
+            run = self._compiled[tip].bind(goals[0], data, settings)
         else:
             evaluate = evaluator(chain, goals, self._kernels)
 
@@ -322,9 +324,7 @@ class Solver:
                 return descend(chain, data, evaluate, q, s, polish)
 
         start = clock()
-        # the search stops early enough to leave the polish of the closest configuration its share
-        settings = Settings(position_tolerance, orientation_tolerance, max_iterations, rest_q, rest_gain,
-                            None if timeout is None else start + (1.0 - _POLISH_SHARE) * timeout, clock)  # fmt: skip
+        settings.deadline = None if timeout is None else start + (1.0 - _POLISH_SHARE) * timeout
         first_deadline = None if first_timeout is None else start + (1.0 - _POLISH_SHARE) * first_timeout
         rng = seed if isinstance(seed, np.random.Generator) else None  # made on the first random restart
 

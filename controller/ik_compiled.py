@@ -271,8 +271,7 @@ def svd_step(A: Any, rhs: Any, lam: float, cost: float) -> Any:
     sigma = np.empty(r)
     for c in range(r):
         sigma[c] = math.sqrt(np.sum(W[:, c] * W[:, c]))
-    order = np.argsort(-sigma)
-    s0, s_last = sigma[order[0]], sigma[order[r - 1]]
+    s0, s_last = sigma.max(), sigma.min()
     dq = np.zeros(k)
     if s0 <= 0.0:
         return dq
@@ -299,24 +298,20 @@ def normal_step(A: Any, m: int, k: int, rhs: Any, lam: float, dq: Any, N: Any, L
     wide = m <= k
     size = m if wide else k
     b, inv, y = w[0], w[1], w[2]
-    if wide:  # (A A^T + lam I) y = rhs, dq = A^T y
-        for i in range(size):
-            for j in range(i + 1):
-                acc = 0.0
-                for c in range(k):
-                    acc += A[i, c] * A[j, c]
-                N[i, j] = acc
+    # wide: (A A^T + lam I) y = rhs, dq = A^T y; tall: (A^T A + lam I) dq = A^T rhs; B B^T either way
+    B = A[:m, :k] if wide else A[:m, :k].T
+    for i in range(size):
+        for j in range(i + 1):
+            acc = 0.0
+            for c in range(B.shape[1]):
+                acc += B[i, c] * B[j, c]
+            N[i, j] = acc
+        if wide:
             b[i] = rhs[i]
-    else:  # (A^T A + lam I) dq = A^T rhs
-        for i in range(size):
-            for j in range(i + 1):
-                acc = 0.0
-                for r in range(m):
-                    acc += A[r, i] * A[r, j]
-                N[i, j] = acc
+        else:
             acc = 0.0
             for r in range(m):
-                acc += A[r, i] * rhs[r]
+                acc += B[i, r] * rhs[r]
             b[i] = acc
     dmin, dmax = math.inf, 0.0
     for i in range(size):
